@@ -1,0 +1,4 @@
+"""The method itself in plain torch: objectives, ODE solvers, encoders, EMA, DDPM baseline.
+
+Nothing in this subpackage imports LeRobot.
+"""

@@ -1,0 +1,238 @@
+"""Training objectives of Trajectory-Consistent Flow Matching, one function per equation.
+
+Paper: "Trajectory-Consistent Flow Matching for Robust Visuomotor Policy Learning",
+sections III (L_CFM, eqs. 4-5) and V (L_rect eq. 7, L_multistep eqs. 8-10, L_vel eq. 11,
+L_action and the total, eq. 12). Plain torch; nothing here knows about LeRobot.
+
+How an objective is written
+---------------------------
+Each objective is a *coroutine* (a generator function). It builds the points at which it
+needs the velocity field, ``yield``s them as a query ``(x, t)`` and receives
+``v_theta(x, t)`` back; when it has what it needs it ``return``s its scalar loss. Queries
+have a leading "copies" axis: ``x`` is ``(M, B, H, D)`` and ``t`` is ``(M, B)``, where
+``B`` is the batch and each of the ``M`` copies belongs to the same observation ``b``.
+
+This keeps every equation readable as a few lines of math and still lets
+:func:`evaluate_objectives` run all terms in lockstep: queries issued in the same round
+are concatenated into one network call, so the whole paper objective costs 5 batched
+calls (12B, 4B, 4B, 4B and 1B samples at the paper's settings) instead of about 25
+sequential ones, and the observation is encoded once. Gradients flow through every
+query, including all steps of the rollouts.
+
+All losses are mean squared errors averaged over valid (non-padded) action steps and the
+action dimension; ``valid`` is a ``(B, H)`` mask (1 = real action, 0 = padding).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Generator
+from typing import Any
+
+import torch
+from torch import Tensor
+
+# A velocity query is (x of shape (M, B, H, D), t of shape (M, B)).
+Query = tuple[Tensor, Tensor]
+Objective = Generator[Query, Tensor, Tensor]
+VelocityFn = Callable[[Tensor, Tensor], Tensor]
+
+
+# --------------------------------------------------------------------------------------
+# Path (eq. 1) and helpers
+# --------------------------------------------------------------------------------------
+def interpolate(x0: Tensor, x1: Tensor, t: Tensor) -> Tensor:
+    """Linear path x_t = (1 - t) x0 + t x1 (eq. 1). ``t`` broadcasts over the last 2 dims."""
+    t = t[..., None, None]
+    return (1.0 - t) * x0 + t * x1
+
+
+def masked_mse(prediction: Tensor, target: Tensor, valid: Tensor | None = None) -> Tensor:
+    """Mean of squared errors over the action dimension and all valid action steps.
+
+    ``prediction`` and ``target`` are ``(..., B, H, D)``; ``valid`` is ``(B, H)`` or None.
+    """
+    err = (prediction - target).pow(2).mean(dim=-1)  # (..., B, H)
+    if valid is None:
+        return err.mean()
+    weight = valid.to(err.dtype).expand_as(err)
+    return (err * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+def segment_end(t: Tensor, num_segments: int) -> Tensor:
+    """tau(t): the end s_k of the segment of [0, 1] (K equal segments) that contains t."""
+    boundaries = torch.linspace(0.0, 1.0, num_segments + 1, device=t.device, dtype=t.dtype)
+    index = torch.searchsorted(boundaries, t.contiguous(), side="left").clamp(min=1, max=num_segments)
+    return boundaries[index]
+
+
+# --------------------------------------------------------------------------------------
+# Time samplers (the distributions each equation states)
+# --------------------------------------------------------------------------------------
+def sample_cfm_times(batch: int, eps: float, *, device=None, generator=None) -> Tensor:
+    """t ~ U[eps, 1] for L_CFM (section III)."""
+    return torch.rand(batch, device=device, generator=generator) * (1.0 - eps) + eps
+
+
+def sample_uniform_times(batch: int, *, device=None, generator=None) -> Tensor:
+    """t ~ U(0, 1) for L_rect (eq. 7)."""
+    return torch.rand(batch, device=device, generator=generator)
+
+
+def sample_segment_times(
+    num_segments: int, batch: int, *, device=None, generator=None
+) -> tuple[Tensor, Tensor]:
+    """K independent pairs t0 < t1 drawn from [0, 1] for L_multistep (eq. 8), each (K, B)."""
+    pair = torch.rand(2, num_segments, batch, device=device, generator=generator)
+    t0, t1 = pair.min(dim=0).values, pair.max(dim=0).values
+    return t0, t1
+
+
+def sample_smoothness_times(num_points: int, batch: int, *, device=None, generator=None) -> Tensor:
+    """S sorted, evenly spaced times on [0, 1) with a random offset, (S, B), for L_vel (eq. 11).
+
+    t_i = (i + u) / S with u ~ U[0, 1): spacing 1/S, the whole interval is covered.
+    """
+    offset = torch.rand(batch, device=device, generator=generator)
+    index = torch.arange(num_points, device=offset.device, dtype=offset.dtype)[:, None]
+    return (index + offset[None, :]) / num_points
+
+
+# --------------------------------------------------------------------------------------
+# The five objectives
+# --------------------------------------------------------------------------------------
+def consistency_fm_loss(
+    x0: Tensor,
+    x1: Tensor,
+    t: Tensor,
+    *,
+    num_segments: int = 3,
+    delta: float = 0.7,
+    alpha: float = 0.8,
+    stop_gradient_target: bool = True,
+    valid: Tensor | None = None,
+) -> Objective:
+    """L_CFM, eqs. (4)-(5): Consistency Flow Matching with K segments.
+
+    r = min(t + delta, 1); both x_t and x_r are stepped (Euler, eq. 4) to tau(t), the end of
+    t's segment, and must agree in position and (weighted by alpha) in velocity.
+    As in the Consistency-FM / FlowPolicy code: the r branch is a stop-gradient target
+    (``stop_gradient_target``), and where r reaches the boundary 1 its Euler step is
+    replaced by the exact path point at tau(t).
+    """
+    r = (t + delta).clamp(max=1.0)
+    tau = segment_end(t, num_segments)
+    xt, xr = interpolate(x0, x1, t), interpolate(x0, x1, r)
+    v = yield torch.stack([xt, xr]), torch.stack([t, r])
+    vt, vr = v[0], v[1]
+    if stop_gradient_target:
+        vr = vr.detach()
+    ft = xt + (tau - t)[:, None, None] * vt
+    fr = xr + (tau - r)[:, None, None] * vr
+    at_boundary = (r >= 1.0)[:, None, None]
+    fr = torch.where(at_boundary, interpolate(x0, x1, tau), fr)
+    return masked_mse(ft, fr, valid) + alpha * masked_mse(vt, vr, valid)
+
+
+def rectified_flow_loss(x0: Tensor, x1: Tensor, t: Tensor, *, valid: Tensor | None = None) -> Objective:
+    """L_rect, eq. (7): regress v_theta(x_t, t) onto the constant target u* = x1 - x0 (eq. 6)."""
+    xt = interpolate(x0, x1, t)
+    v = yield xt[None], t[None]
+    return masked_mse(v[0], x1 - x0, valid)
+
+
+def multistep_consistency_loss(
+    x0: Tensor,
+    x1: Tensor,
+    t0: Tensor,
+    t1: Tensor,
+    *,
+    num_steps: int = 4,
+    valid: Tensor | None = None,
+) -> Objective:
+    """L_multistep, eqs. (8)-(10): S Euler steps from x_{t0} must reproduce (t1 - t0)(x1 - x0).
+
+    ``t0``, ``t1`` are (K, B): K independent segments per sample, averaged. The gradient
+    flows through all S steps (no detach anywhere in the rollout).
+    """
+    x_start = interpolate(x0[None], x1[None], t0)  # (K, B, H, D)
+    h = (t1 - t0) / num_steps  # (K, B)
+    x = x_start
+    for s in range(num_steps):
+        v = yield x, t0 + s * h
+        x = x + h[..., None, None] * v
+    target = (t1 - t0)[..., None, None] * (x1 - x0)[None]
+    return masked_mse(x - x_start, target, valid)
+
+
+def velocity_smoothness_loss(x0: Tensor, x1: Tensor, t: Tensor, *, valid: Tensor | None = None) -> Objective:
+    """L_vel, eq. (11): mean squared difference of consecutive velocities at S sorted times.
+
+    ``t`` is (S, B), sorted along S; all points lie on the same path (x0, x1) per sample.
+    """
+    x = interpolate(x0[None], x1[None], t)  # (S, B, H, D)
+    v = yield x, t
+    return masked_mse(v[1:], v[:-1], valid)
+
+
+def action_endpoint_loss(
+    x0: Tensor, x1: Tensor, *, num_steps: int = 5, valid: Tensor | None = None
+) -> Objective:
+    """L_action (section V-E): an S_act-step Euler rollout from x0 to t = 1 must land on x1."""
+    h = 1.0 / num_steps
+    x = x0
+    for s in range(num_steps):
+        t = torch.full(x0.shape[:1], s * h, device=x0.device, dtype=x0.dtype)
+        v = yield x[None], t[None]
+        x = x + h * v[0]
+    return masked_mse(x, x1, valid)
+
+
+def total_loss(terms: dict[str, Tensor], weights: dict[str, float]) -> Tensor:
+    """Eq. (12): L = L_CFM + lambda_r L_rect + lambda_c L_multistep + lambda_v L_vel + lambda_a L_action.
+
+    ``weights`` maps a term's name to its lambda (L_CFM's weight is 1). Terms absent from
+    ``terms`` (removed because their lambda is 0) contribute nothing.
+    """
+    loss = None
+    for name, value in terms.items():
+        contribution = weights.get(name, 1.0) * value
+        loss = contribution if loss is None else loss + contribution
+    if loss is None:
+        raise ValueError("total_loss needs at least one term")
+    return loss
+
+
+# --------------------------------------------------------------------------------------
+# Running objectives
+# --------------------------------------------------------------------------------------
+def evaluate_objectives(objectives: dict[str, Objective], velocity_fn: VelocityFn) -> dict[str, Tensor]:
+    """Run several objectives in lockstep, one ``velocity_fn`` call per round.
+
+    ``velocity_fn(x, t)`` receives ``x`` of shape (M, B, H, D) and ``t`` of shape (M, B),
+    the concatenation of every pending query, and returns velocities shaped like ``x``.
+    """
+    results: dict[str, Tensor] = {}
+    pending: dict[str, Query] = {}
+    for name, objective in objectives.items():
+        _advance(name, objective, None, pending, results)
+    while pending:
+        names = list(pending)
+        xs, ts = zip(*(pending[name] for name in names), strict=True)
+        sizes = [x.shape[0] for x in xs]
+        velocities = velocity_fn(torch.cat(xs), torch.cat(ts)).split(sizes)
+        for name, v in zip(names, velocities, strict=True):
+            _advance(name, objectives[name], v, pending, results)
+    return results
+
+
+def evaluate_objective(objective: Objective, velocity_fn: VelocityFn) -> Tensor:
+    """Run a single objective to completion."""
+    return evaluate_objectives({"loss": objective}, velocity_fn)["loss"]
+
+
+def _advance(name: str, objective: Objective, value: Any, pending: dict, results: dict) -> None:
+    try:
+        pending[name] = objective.send(value)
+    except StopIteration as stop:
+        pending.pop(name, None)
+        results[name] = stop.value
