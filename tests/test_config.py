@@ -58,6 +58,7 @@ def test_cpu_preset_is_explicit_and_only_changes_the_unet():
         ({"num_inference_steps": 0}, "num_inference_steps"),
         ({"vel_points": 1}, "vel_points"),
         ({"ema_decay": 1.0}, "ema_decay"),
+        ({"aux_batch_fraction": 0.0}, "aux_batch_fraction"),
     ],
 )
 def test_bad_config_is_rejected_at_construction(kwargs, match):

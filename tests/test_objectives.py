@@ -19,12 +19,12 @@ def times(*values: float) -> torch.Tensor:
     return torch.tensor(values, dtype=torch.float64)
 
 
-def field_identity(x, t):
+def field_identity(x, t, row):
     """v(x, t) = x."""
     return x.clone()
 
 
-def field_time(x, t):
+def field_time(x, t, row):
     """v(x, t) = t (broadcast over the action)."""
     return t[..., None, None].expand_as(x).clone()
 
@@ -45,8 +45,8 @@ def random_pair():
 
 
 def exact_field(x0, x1):
-    def v(x, t):
-        return (x1 - x0).expand_as(x).clone()
+    def v(x, t, row):
+        return (x1 - x0)[row]
 
     return v
 
@@ -73,7 +73,7 @@ def test_exact_field_gives_zero_for_every_term(random_pair):
 
 def test_wrong_field_gives_positive_loss(random_pair):
     x0, x1 = random_pair
-    zero = lambda x, t: torch.zeros_like(x)  # noqa: E731
+    zero = lambda x, t, row: torch.zeros_like(x)  # noqa: E731
     assert run(obj.rectified_flow_loss(x0, x1, times(*[0.3] * 6)), zero) > 0.1
     assert run(obj.action_endpoint_loss(x0, x1), zero) > 0.1
 
@@ -120,7 +120,7 @@ def test_action_endpoint_hand_value():
 
 def test_consistency_fm_hand_values():
     x0, x1 = scalar(0.0), scalar(1.0)
-    zero = lambda x, t: torch.zeros_like(x)  # noqa: E731
+    zero = lambda x, t, row: torch.zeros_like(x)  # noqa: E731
     # t = 0.1: r = 0.8 < 1, tau = 1/3; v = 0 so f_t = x_t = 0.1 and f_r = x_r = 0.8
     assert run(obj.consistency_fm_loss(x0, x1, times(0.1)), zero) == pytest.approx(0.49)
     # t = 0.5: r clamps to 1, so f_r is the exact path point at tau(0.5) = 2/3
@@ -137,7 +137,7 @@ def test_consistency_fm_stop_gradient_target():
     theta = torch.tensor(0.3, dtype=torch.float64, requires_grad=True)
     seen = []
 
-    def field(x, t):
+    def field(x, t, row):
         v = theta * x
         v.retain_grad()
         seen.append(v)
@@ -145,9 +145,10 @@ def test_consistency_fm_stop_gradient_target():
 
     loss = obj.evaluate_objective(obj.consistency_fm_loss(x0, x1, times(0.1)), field)
     loss.backward()
-    # one call with both branches stacked; only the t branch (index 0) receives gradient
+    # one call with both branches stacked (rows: t branch, then r branch); only the t branch
+    # receives gradient
     grad = seen[0].grad
-    assert grad[0].abs().sum() > 0 and grad[1].abs().sum() == 0
+    assert grad.shape[0] == 2 and grad[0].abs().sum() > 0 and grad[1].abs().sum() == 0
 
 
 def test_segment_end():
@@ -178,7 +179,7 @@ def test_multistep_gradient_flows_through_every_step(steps):
     theta = torch.tensor(0.7, dtype=torch.float64, requires_grad=True)
     loss = obj.evaluate_objective(
         obj.multistep_consistency_loss(x0, x1, times(a)[None], times(b)[None], num_steps=steps),
-        lambda x, t: theta * x,
+        lambda x, t, row: theta * x,
     )
     loss.backward()
     th = 0.7
@@ -193,7 +194,7 @@ def test_multistep_gradient_flows_through_every_step(steps):
 
 def test_action_endpoint_gradient_flows_through_every_step():
     theta = torch.tensor(0.5, dtype=torch.float64, requires_grad=True)
-    loss = obj.evaluate_objective(obj.action_endpoint_loss(scalar(1.0), scalar(0.0), num_steps=5), lambda x, t: theta * x)
+    loss = obj.evaluate_objective(obj.action_endpoint_loss(scalar(1.0), scalar(0.0), num_steps=5), lambda x, t, row: theta * x)
     loss.backward()
     # L = (1 + 0.2 theta)^10 -> dL/dtheta = 10 (1 + 0.2 theta)^9 0.2
     assert float(theta.grad) == pytest.approx(10 * 1.1**9 * 0.2)
@@ -205,7 +206,7 @@ def test_padded_actions_are_excluded(random_pair):
     valid[:, 10:] = False
     garbage = x1.clone()
     garbage[:, 10:] = 1e6
-    zero = lambda x, t: torch.zeros_like(x)  # noqa: E731
+    zero = lambda x, t, row: torch.zeros_like(x)  # noqa: E731
     t = times(*[0.4] * x1.shape[0])
     masked = run(obj.rectified_flow_loss(x0, garbage, t, valid=valid), zero)
     reference = run(obj.rectified_flow_loss(x0[:, :10], x1[:, :10], t), zero)
@@ -222,7 +223,7 @@ def test_lockstep_batching_matches_separate_runs_and_batches_calls(random_pair):
     net = torch.nn.Sequential(torch.nn.Linear(5, 32), torch.nn.Tanh(), torch.nn.Linear(32, 4)).double()
     calls = []
 
-    def field(x, t):
+    def field(x, t, row):
         calls.append(x.shape[0])
         inp = torch.cat([x, t[..., None, None].expand(*x.shape[:-1], 1)], dim=-1)
         return net(inp)
@@ -243,16 +244,40 @@ def test_lockstep_batching_matches_separate_runs_and_batches_calls(random_pair):
         }
 
     together = obj.evaluate_objectives(objectives(), field)
-    # 5 rounds: (2 + 1 + 3 + 5 + 1) copies, then multistep (3) + action (1) x3, then action alone
-    assert calls == [12, 4, 4, 4, 1]
+    # 5 rounds: (2 + 1 + 3 + 5 + 1) copies of the batch (B = 6), then multistep (3) + action
+    # (1) three times, then action alone
+    assert calls == [12 * b, 4 * b, 4 * b, 4 * b, b]
     calls.clear()
     for name, objective in objectives().items():
         alone = obj.evaluate_objective(objective, field)
         assert float(alone.detach()) == pytest.approx(float(together[name].detach()), rel=1e-12), name
-    assert sum(calls) == 25
+    assert sum(calls) == 25 * b
 
 
 def test_total_loss_weights():
     terms = {"loss_cfm": torch.tensor(1.0), "loss_rect": torch.tensor(2.0), "loss_vel": torch.tensor(3.0)}
     weights = {"loss_cfm": 1.0, "loss_rect": 1.0, "loss_multistep": 0.5, "loss_vel": 0.1}
     assert float(obj.total_loss(terms, weights)) == pytest.approx(1 + 2 + 0.3)
+
+
+def test_rows_map_queries_to_their_observation():
+    """Each query row carries the index of the batch sample it belongs to."""
+    x0 = torch.zeros(4, 2, 1, dtype=torch.float64)
+    x1 = torch.arange(4, dtype=torch.float64)[:, None, None].expand(4, 2, 1).clone()
+    seen = []
+
+    def field(x, t, row):
+        seen.append(row.clone())
+        return (x1 - x0)[row]  # needs the right row to be exact
+
+    t0, t1 = torch.zeros(3, 2, dtype=torch.float64), torch.ones(3, 2, dtype=torch.float64)
+    # a prefix of the batch (b = 2) works too
+    loss = obj.evaluate_objectives(
+        {
+            "ms": obj.multistep_consistency_loss(x0[:2], x1[:2], t0, t1),
+            "rect": obj.rectified_flow_loss(x0, x1, torch.full((4,), 0.5, dtype=torch.float64)),
+        },
+        field,
+    )
+    assert float(loss["ms"]) == 0.0 and float(loss["rect"]) == 0.0
+    assert seen[0].tolist() == [0, 1] * 3 + [0, 1, 2, 3]

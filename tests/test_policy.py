@@ -58,6 +58,16 @@ def test_zero_lambda_removes_the_term(zeroed, removed, samples):
     assert calls == samples
 
 
+def test_aux_batch_fraction_runs_rollout_terms_on_part_of_the_batch():
+    config = tiny_config(aux_batch_fraction=0.5)
+    policy = TrajFMPolicy(config)
+    calls = count_unet_samples(policy)
+    _, info = policy.forward(random_batch(config, batch=4))
+    assert set(info) == ALL_TERMS
+    # CFM 2x4 + rect 4 on the whole batch; multistep 3x2 + vel 5x2 + action 2 on half of it
+    assert calls == [8 + 4 + 6 + 10 + 2, 8, 8, 8, 2]
+
+
 @pytest.mark.parametrize("objective, term", [("consistency_fm", "loss_cfm"), ("ddpm", "loss_ddpm")])
 def test_baselines_train_with_their_own_objective(objective, term):
     config = tiny_config(objective=objective)

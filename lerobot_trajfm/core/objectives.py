@@ -9,15 +9,16 @@ How an objective is written
 Each objective is a *coroutine* (a generator function). It builds the points at which it
 needs the velocity field, ``yield``s them as a query ``(x, t)`` and receives
 ``v_theta(x, t)`` back; when it has what it needs it ``return``s its scalar loss. Queries
-have a leading "copies" axis: ``x`` is ``(M, B, H, D)`` and ``t`` is ``(M, B)``, where
-``B`` is the batch and each of the ``M`` copies belongs to the same observation ``b``.
+have a leading "copies" axis: ``x`` is ``(M, b, H, D)`` and ``t`` is ``(M, b)``: M copies of
+the first ``b`` samples of the batch (an objective may work on a prefix of the batch).
 
 This keeps every equation readable as a few lines of math and still lets
 :func:`evaluate_objectives` run all terms in lockstep: queries issued in the same round
-are concatenated into one network call, so the whole paper objective costs 5 batched
-calls (12B, 4B, 4B, 4B and 1B samples at the paper's settings) instead of about 25
-sequential ones, and the observation is encoded once. Gradients flow through every
-query, including all steps of the rollouts.
+are flattened and concatenated into one network call, together with the batch row each
+query row belongs to, so the whole paper objective costs 5 batched calls (12B, 4B, 4B, 4B
+and 1B samples at the paper's settings) instead of about 25 sequential ones, and the
+observation is encoded once. Gradients flow through every query, including all steps of
+the rollouts.
 
 All losses are mean squared errors averaged over valid (non-padded) action steps and the
 action dimension; ``valid`` is a ``(B, H)`` mask (1 = real action, 0 = padding).
@@ -31,10 +32,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
-# A velocity query is (x of shape (M, B, H, D), t of shape (M, B)).
+# A velocity query is (x of shape (M, b, H, D), t of shape (M, b)).
 Query = tuple[Tensor, Tensor]
 Objective = Generator[Query, Tensor, Tensor]
-VelocityFn = Callable[[Tensor, Tensor], Tensor]
+# velocity_fn(x (N, H, D), t (N,), row (N,)) -> v (N, H, D); row[i] is the batch sample (the
+# observation) that query row i belongs to.
+VelocityFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 
 
 # --------------------------------------------------------------------------------------
@@ -208,8 +211,9 @@ def total_loss(terms: dict[str, Tensor], weights: dict[str, float]) -> Tensor:
 def evaluate_objectives(objectives: dict[str, Objective], velocity_fn: VelocityFn) -> dict[str, Tensor]:
     """Run several objectives in lockstep, one ``velocity_fn`` call per round.
 
-    ``velocity_fn(x, t)`` receives ``x`` of shape (M, B, H, D) and ``t`` of shape (M, B),
-    the concatenation of every pending query, and returns velocities shaped like ``x``.
+    Every pending query ``(x (M, b, H, D), t (M, b))`` is flattened to ``M * b`` rows; the
+    rows of all queries are concatenated and ``velocity_fn(x, t, row)`` is called once with
+    ``row`` giving each row's batch sample.
     """
     results: dict[str, Tensor] = {}
     pending: dict[str, Query] = {}
@@ -217,11 +221,16 @@ def evaluate_objectives(objectives: dict[str, Objective], velocity_fn: VelocityF
         _advance(name, objective, None, pending, results)
     while pending:
         names = list(pending)
-        xs, ts = zip(*(pending[name] for name in names), strict=True)
-        sizes = [x.shape[0] for x in xs]
-        velocities = velocity_fn(torch.cat(xs), torch.cat(ts)).split(sizes)
-        for name, v in zip(names, velocities, strict=True):
-            _advance(name, objectives[name], v, pending, results)
+        xs, ts, rows = [], [], []
+        for name in names:
+            x, t = pending[name]
+            copies, batch = t.shape
+            xs.append(x.reshape(copies * batch, *x.shape[2:]))
+            ts.append(t.reshape(-1))
+            rows.append(torch.arange(batch, device=t.device).repeat(copies))
+        v = velocity_fn(torch.cat(xs), torch.cat(ts), torch.cat(rows))
+        for name, x, v_part in zip(names, xs, v.split([len(x) for x in xs]), strict=True):
+            _advance(name, objectives[name], v_part.view_as(pending[name][0]), pending, results)
     return results
 
 

@@ -60,6 +60,9 @@ class TrajFMConfig(PreTrainedConfig):
         action_rollout_steps: S_act, Euler steps from noise to t = 1 in L_action.
         time_embed_scale: flow time t in [0, 1] enters the UNet's sinusoidal embedding as
             t * time_embed_scale (FlowPolicy: 99, the DDPM step range).
+        aux_batch_fraction: share of each batch on which the rollout terms (L_multistep, L_vel,
+            L_action: ~22 of the ~25 network calls per sample) are computed. 1.0 is the paper;
+            lower is a documented speed option for small machines, not the method.
 
     Shapes:
         horizon: H, actions predicted per chunk (16). n_obs_steps: observation steps stacked
@@ -120,6 +123,7 @@ class TrajFMConfig(PreTrainedConfig):
     vel_points: int = 5
     action_rollout_steps: int = 5
     time_embed_scale: float = 99.0
+    aux_batch_fraction: float = 1.0
 
     # Inference.
     solver: str | None = None
@@ -189,6 +193,8 @@ class TrajFMConfig(PreTrainedConfig):
         for name in ("lambda_rect", "lambda_multistep", "lambda_vel", "lambda_action", "cfm_alpha"):
             if getattr(self, name) < 0:
                 raise ValueError(f"policy.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.aux_batch_fraction <= 1.0:
+            raise ValueError(f"policy.aux_batch_fraction must be in (0, 1], got {self.aux_batch_fraction}")
         if not 0.0 < self.cfm_delta <= 1.0:
             raise ValueError(f"policy.cfm_delta must be in (0, 1], got {self.cfm_delta}")
         if not 0.0 <= self.cfm_eps < 1.0:

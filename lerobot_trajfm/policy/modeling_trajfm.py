@@ -10,6 +10,7 @@ and UNet, so only the objective and the solver differ.
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from types import SimpleNamespace
 
@@ -127,28 +128,30 @@ class TrajFMModel(nn.Module):
             terms["loss_rect"] = obj.rectified_flow_loss(
                 x0, x1, obj.sample_uniform_times(batch, device=device), valid=valid
             )
+        # The rollout terms cost ~22 network calls per sample; `aux_batch_fraction` < 1 (an
+        # explicit, non-paper option) computes them on the first part of the batch only.
+        m = max(1, math.ceil(c.aux_batch_fraction * batch))
+        x0a, x1a, valida = x0[:m], x1[:m], None if valid is None else valid[:m]
         if c.lambda_multistep > 0:
-            t0, t1 = obj.sample_segment_times(c.multistep_segments, batch, device=device)
+            t0, t1 = obj.sample_segment_times(c.multistep_segments, m, device=device)
             terms["loss_multistep"] = obj.multistep_consistency_loss(
-                x0, x1, t0, t1, num_steps=c.multistep_steps, valid=valid
+                x0a, x1a, t0, t1, num_steps=c.multistep_steps, valid=valida
             )
         if c.lambda_vel > 0:
             terms["loss_vel"] = obj.velocity_smoothness_loss(
-                x0, x1, obj.sample_smoothness_times(c.vel_points, batch, device=device), valid=valid
+                x0a, x1a, obj.sample_smoothness_times(c.vel_points, m, device=device), valid=valida
             )
         if c.lambda_action > 0:
             terms["loss_action"] = obj.action_endpoint_loss(
-                x0, x1, num_steps=c.action_rollout_steps, valid=valid
+                x0a, x1a, num_steps=c.action_rollout_steps, valid=valida
             )
         return terms
 
     def _batched_velocity(self, cond: Tensor) -> obj.VelocityFn:
-        """Velocity for queries with M copies of the batch: x (M, B, H, D), t (M, B)."""
+        """v_theta for the flattened queries of all objectives; ``row`` picks each one's condition."""
 
-        def velocity_fn(x: Tensor, t: Tensor) -> Tensor:
-            copies = x.shape[0]
-            v = self.velocity(x.flatten(0, 1), t.flatten(0, 1), cond.repeat(copies, 1))
-            return v.view_as(x)
+        def velocity_fn(x: Tensor, t: Tensor, row: Tensor) -> Tensor:
+            return self.velocity(x, t, cond[row])
 
         return velocity_fn
 

@@ -1,0 +1,165 @@
+"""The LeRobot processor step that turns RGB-D observations into point clouds.
+
+For each configured camera ``<cam>`` it reads
+
+- ``observation.images.<cam>``: colour, (..., 3, H, W) float in [0, 1] (LeRobot's layout) or
+  (..., H, W, 3) uint8;
+- ``observation.images.<cam>_depth``: depth, (..., 1, H, W) or (..., H, W), in ``depth_unit``
+  (LeRobot loads and robots send millimetres by default);
+- the camera pose: ``observation.camera_pose.<cam>`` (..., 4, 4) when the camera moves, else
+  the static extrinsics of its calibration; and ``observation.camera_intrinsics.<cam>``
+  (..., 3, 3) if present, else the calibrated intrinsics;
+
+and writes ``observation.point_cloud.<cam>`` (..., N, 3 | 6) float32. An observation that
+already holds the cloud is left as it is, so the same saved pipeline serves training on a
+dataset with pre-built clouds and deployment on raw RGB-D frames. The conversion itself is
+:func:`lerobot_trajfm.geometry.pointcloud.rgbd_to_point_cloud`; the offline dataset builder
+calls this same step, so identical frames give identical clouds on both paths.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
+
+from ..geometry.pointcloud import CameraCalibration, PointCloudError, PointCloudSpec, rgbd_to_point_cloud
+
+POINT_CLOUD_KEY = "observation.point_cloud.{camera}"
+RGB_KEY = "observation.images.{camera}"
+DEPTH_KEY = "observation.images.{camera}_depth"
+POSE_KEY = "observation.camera_pose.{camera}"
+INTRINSICS_KEY = "observation.camera_intrinsics.{camera}"
+DEPTH_UNITS = {"m": 1.0, "mm": 1e-3}
+
+
+@dataclass
+class CameraCloudConfig:
+    """Everything needed to build one camera's cloud; stored as JSON with the pipeline."""
+
+    calibration: dict
+    spec: dict = field(default_factory=dict)
+    depth_unit: str = "mm"
+    moving: bool = False  # read the pose from observation.camera_pose.<cam> every frame
+
+    def __post_init__(self):
+        if self.depth_unit not in DEPTH_UNITS:
+            raise ValueError(f"depth_unit must be one of {sorted(DEPTH_UNITS)}, got {self.depth_unit!r}")
+        self._calibration = CameraCalibration.from_dict(self.calibration)
+        self._spec = PointCloudSpec(**self.spec)
+        if not self.moving and self._calibration.extrinsics is None:
+            raise ValueError("a static camera needs extrinsics in its calibration (or set moving=True)")
+
+
+@ProcessorStepRegistry.register(name="trajfm_rgbd_to_point_cloud")
+@dataclass
+class RGBDToPointCloudStep(ObservationProcessorStep):
+    """RGB-D + calibration -> ``observation.point_cloud.<camera>`` for every configured camera.
+
+    Args:
+        cameras: camera name -> :class:`CameraCloudConfig` fields (calibration, spec,
+            depth_unit, moving).
+    """
+
+    cameras: dict[str, dict] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self._configs = {name: CameraCloudConfig(**cfg) for name, cfg in self.cameras.items()}
+
+    def get_config(self) -> dict[str, Any]:
+        return {"cameras": self.cameras}
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        observation = dict(observation)
+        for camera, cfg in self._configs.items():
+            out_key = POINT_CLOUD_KEY.format(camera=camera)
+            if out_key in observation:
+                continue
+            observation[out_key] = self.build(observation, camera, cfg)
+        return observation
+
+    def build(self, observation: dict[str, Any], camera: str, cfg: CameraCloudConfig) -> torch.Tensor:
+        rgb_key, depth_key = RGB_KEY.format(camera=camera), DEPTH_KEY.format(camera=camera)
+        if depth_key not in observation:
+            raise KeyError(
+                f"camera '{camera}': observation has no depth '{depth_key}' to build '{POINT_CLOUD_KEY.format(camera=camera)}' "
+                f"(observation keys: {sorted(observation)})"
+            )
+        raw = _depth_without_channel(_to_numpy(observation[depth_key]))
+        lead, size = raw.shape[:-2], raw.shape[-2:]
+        depth = raw.reshape(-1, *size).astype(np.float64) * DEPTH_UNITS[cfg.depth_unit]
+        frames = depth.shape[0]
+        rgb = None
+        if cfg._spec.use_rgb:
+            if rgb_key not in observation:
+                raise KeyError(f"camera '{camera}': use_rgb is set but the observation has no colour '{rgb_key}'")
+            rgb = _channels_last(_to_numpy(observation[rgb_key])).reshape(frames, *size, 3)
+        poses = self._per_frame(observation, POSE_KEY.format(camera=camera), (4, 4), frames, required=cfg.moving, camera=camera)
+        intrinsics = self._per_frame(observation, INTRINSICS_KEY.format(camera=camera), (3, 3), frames, required=False, camera=camera)
+        clouds = []
+        for i in range(frames):
+            calibration = cfg._calibration
+            if intrinsics is not None:
+                calibration = CameraCalibration(intrinsics[i], calibration.extrinsics)
+            clouds.append(
+                rgbd_to_point_cloud(
+                    depth[i],
+                    calibration,
+                    cfg._spec,
+                    rgb=None if rgb is None else rgb[i],
+                    pose=None if poses is None else poses[i],
+                    name=camera,
+                )
+            )
+        cloud = torch.from_numpy(np.stack(clouds))
+        return cloud.reshape(*lead, *cloud.shape[1:])
+
+    @staticmethod
+    def _per_frame(observation, key, shape, frames, *, required, camera) -> np.ndarray | None:
+        if key not in observation:
+            if required:
+                raise KeyError(f"camera '{camera}' moves but the observation has no pose '{key}'")
+            return None
+        value = _to_numpy(observation[key]).astype(np.float64)
+        if value.shape[-2:] != shape:
+            raise PointCloudError(f"camera '{camera}': '{key}' must end in shape {shape}, got {value.shape}")
+        return value.reshape(frames, *shape)
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        observation = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
+        for camera, cfg in self._configs.items():
+            observation[POINT_CLOUD_KEY.format(camera=camera)] = PolicyFeature(
+                type=FeatureType.STATE, shape=(cfg._spec.num_points, cfg._spec.channels)
+            )
+        return {**features, PipelineFeatureType.OBSERVATION: observation}
+
+
+def _to_numpy(value) -> np.ndarray:
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+def _depth_without_channel(depth: np.ndarray) -> np.ndarray:
+    """(..., 1, H, W) or (..., H, W, 1) -> (..., H, W); (..., H, W) is returned as is."""
+    if depth.ndim >= 3 and depth.shape[-3] == 1:
+        return depth[..., 0, :, :]
+    if depth.ndim >= 3 and depth.shape[-1] == 1:
+        return depth[..., 0]
+    return depth
+
+
+def _channels_last(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3, H, W) -> (..., H, W, 3); channels-last input is returned as is."""
+    if rgb.shape[-1] == 3:
+        return rgb
+    if rgb.shape[-3] == 3:
+        return np.moveaxis(rgb, -3, -1)
+    raise PointCloudError(f"colour frame must have 3 channels first or last, got shape {rgb.shape}")

@@ -1,0 +1,197 @@
+"""Training-step and inference-latency benchmark of trajfm against its two baselines.
+
+Prints (and optionally writes as JSON) two tables for one model size:
+
+- training step time (forward + backward + AdamW step + EMA update) of ``trajfm``,
+  ``consistency_fm`` and ``ddpm`` at the same batch, and trajfm's ratio to consistency_fm
+  (the paper reports ~+35% per epoch on an RTX 4090 at batch 64);
+- milliseconds per action chunk at batch 1 (encoder included) for RK4-30, Euler-1 and DDIM-10.
+
+Examples::
+
+    lerobot-trajfm-benchmark --preset=cpu
+    lerobot-trajfm-benchmark --preset=paper --n_points=8192 --device=cuda
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import draccus
+import torch
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from ..policy import TrajFMConfig, TrajFMPolicy
+
+
+@dataclass
+class BenchmarkConfig:
+    preset: str = "cpu"  # "paper" (68.5 M UNet) or "cpu" (5.8 M)
+    batch_size: int = 64  # the paper's batch
+    n_points: int | None = None  # per camera; default 512 (cpu) / 8192 (paper, section VI-A)
+    point_channels: int = 6  # xyz + rgb
+    state_dim: int = 21  # section VI-A
+    action_dim: int = 7
+    cameras: list[str] = field(default_factory=lambda: ["agentview", "eye_in_hand"])
+    train_repeats: int = 5
+    inference_repeats: int = 10
+    warmup: int = 2
+    device: str = "cpu"
+    threads: int | None = None  # torch.set_num_threads; default: torch's choice
+    seed: int = 0
+    output: Path | None = None  # JSON file for the results
+
+
+def _features(cfg: BenchmarkConfig, n_points: int):
+    inputs = {"observation.state": PolicyFeature(FeatureType.STATE, (cfg.state_dim,))}
+    for camera in cfg.cameras:
+        inputs[f"observation.point_cloud.{camera}"] = PolicyFeature(FeatureType.STATE, (n_points, cfg.point_channels))
+    return inputs, {"action": PolicyFeature(FeatureType.ACTION, (cfg.action_dim,))}
+
+
+def _batch(policy: TrajFMPolicy, batch_size: int, device: str, with_action: bool) -> dict:
+    c = policy.config
+    batch = {k: torch.randn(batch_size, c.n_obs_steps, *ft.shape, device=device) for k, ft in c.input_features.items()}
+    if with_action:
+        batch["action"] = torch.randn(batch_size, c.horizon, c.action_feature.shape[0], device=device)
+        batch["action_is_pad"] = torch.zeros(batch_size, c.horizon, dtype=torch.bool, device=device)
+    return batch
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _time(fn, repeats: int, warmup: int, device: str) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    out = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        out.append(time.perf_counter() - start)
+    return out
+
+
+def _policy(cfg: BenchmarkConfig, n_points: int, **overrides) -> TrajFMPolicy:
+    inputs, outputs = _features(cfg, n_points)
+    config = TrajFMConfig(
+        input_features=inputs, output_features=outputs, device=cfg.device, preset=cfg.preset, **overrides
+    )
+    return TrajFMPolicy(config).to(cfg.device)
+
+
+def benchmark_training(cfg: BenchmarkConfig, n_points: int) -> dict:
+    results = {}
+    for objective in ("trajfm", "consistency_fm", "ddpm"):
+        torch.manual_seed(cfg.seed)
+        policy = _policy(cfg, n_points, objective=objective).train()
+        optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
+        batch = _batch(policy, cfg.batch_size, cfg.device, with_action=True)
+
+        def step():
+            loss, _ = policy.forward(batch)
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            policy.update()
+
+        if cfg.device.startswith("cuda"):
+            torch.cuda.reset_peak_memory_stats()
+        times = _time(step, cfg.train_repeats, cfg.warmup, cfg.device)
+        results[objective] = {
+            "step_s_median": statistics.median(times),
+            "step_s_min": min(times),
+            "params_M": sum(p.numel() for p in policy.model.parameters()) / 1e6,
+        }
+        if cfg.device.startswith("cuda"):
+            results[objective]["peak_mem_GB"] = torch.cuda.max_memory_allocated() / 1e9
+        logging.info("train %-15s %.3f s/step", objective, results[objective]["step_s_median"])
+        del policy, optimizer
+    results["trajfm_over_consistency_fm"] = (
+        results["trajfm"]["step_s_median"] / results["consistency_fm"]["step_s_median"]
+    )
+    return results
+
+
+def benchmark_inference(cfg: BenchmarkConfig, n_points: int) -> dict:
+    settings = {
+        "rk4-30": dict(objective="trajfm", solver="rk4", num_inference_steps=30),
+        "euler-1": dict(objective="consistency_fm", solver="euler", num_inference_steps=1),
+        "ddim-10": dict(objective="ddpm", solver="ddim", num_inference_steps=10),
+    }
+    results = {}
+    for name, overrides in settings.items():
+        torch.manual_seed(cfg.seed)
+        policy = _policy(cfg, n_points, **overrides).eval()
+        batch = _batch(policy, 1, cfg.device, with_action=False)
+        times = _time(lambda p=policy, b=batch: p.predict_action_chunk(b), cfg.inference_repeats, cfg.warmup, cfg.device)
+        results[name] = {"ms_per_chunk_median": 1e3 * statistics.median(times), "ms_min": 1e3 * min(times)}
+        logging.info("infer %-8s %.1f ms/chunk", name, results[name]["ms_per_chunk_median"])
+    return results
+
+
+def machine() -> dict:
+    info = {"platform": platform.platform(), "processor": platform.processor(), "torch": torch.__version__}
+    info["threads"] = torch.get_num_threads()
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name()
+    return info
+
+
+def run(cfg: BenchmarkConfig) -> dict:
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    n_points = cfg.n_points or (8192 if cfg.preset == "paper" else 512)
+    result = {
+        "config": {**asdict(cfg), "n_points": n_points, "output": str(cfg.output) if cfg.output else None},
+        "machine": machine(),
+        "train": benchmark_training(cfg, n_points),
+        "inference": benchmark_inference(cfg, n_points),
+    }
+    print(format_tables(result))
+    if cfg.output:
+        cfg.output.parent.mkdir(parents=True, exist_ok=True)
+        cfg.output.write_text(json.dumps(result, indent=2))
+    return result
+
+
+def format_tables(result: dict) -> str:
+    c, train, infer = result["config"], result["train"], result["inference"]
+    lines = [
+        f"preset={c['preset']} batch={c['batch_size']} points/camera={c['n_points']} cameras={len(c['cameras'])} "
+        f"device={c['device']} threads={result['machine']['threads']}",
+        "",
+        "| objective | params (M) | train step (s, median) |",
+        "|---|---|---|",
+    ]
+    for objective in ("trajfm", "consistency_fm", "ddpm"):
+        r = train[objective]
+        lines.append(f"| {objective} | {r['params_M']:.1f} | {r['step_s_median']:.3f} |")
+    lines += [
+        f"trajfm / consistency_fm step time: {train['trajfm_over_consistency_fm']:.2f}x",
+        "",
+        "| inference (batch 1) | ms per action chunk (median) |",
+        "|---|---|",
+    ]
+    lines += [f"| {name} | {r['ms_per_chunk_median']:.1f} |" for name, r in infer.items()]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    run(draccus.parse(BenchmarkConfig))
+
+
+if __name__ == "__main__":
+    main()
