@@ -1,13 +1,24 @@
 """lerobot_trajfm: Trajectory-Consistent Flow Matching for LeRobot.
 
 Importing this package registers with LeRobot:
-- the policy type ``trajfm`` (``--policy.type=trajfm``) and its processor steps.
+- the policy type ``trajfm`` (``--policy.type=trajfm``) and its processor steps
+  (``trajfm_point_cloud_batch``, ``trajfm_rgbd_to_point_cloud``);
+- the environment ``metaworld_rgbd`` (``--env.type=metaworld_rgbd``).
 
 LeRobot imports it by itself through the ``lerobot_policy_trajfm`` distribution.
 """
 
+from .envs import MetaworldRGBDEnvConfig
 from .policy import TrajFMConfig, TrajFMPolicy, make_trajfm_pre_post_processors
+from .processors.rgbd_to_point_cloud import RGBDToPointCloudStep
 
 __version__ = "0.1.0"
 
-__all__ = ["TrajFMConfig", "TrajFMPolicy", "make_trajfm_pre_post_processors", "__version__"]
+__all__ = [
+    "MetaworldRGBDEnvConfig",
+    "RGBDToPointCloudStep",
+    "TrajFMConfig",
+    "TrajFMPolicy",
+    "make_trajfm_pre_post_processors",
+    "__version__",
+]

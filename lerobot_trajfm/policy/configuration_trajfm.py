@@ -7,6 +7,7 @@ for a CPU are an explicit preset (``--policy.preset=cpu``), never a silent chang
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from typing import Any
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -167,6 +168,12 @@ class TrajFMConfig(PreTrainedConfig):
 
     preset: str = "paper"
 
+    # How each camera's cloud was built from RGB-D frames (calibration, crop, size,
+    # sampling). Filled from the training dataset's meta/info.json by LeRobot's make_policy
+    # (set_dataset_feature_metadata) and saved with the checkpoint; the pre-processor uses it
+    # to build the same clouds from live RGB-D observations. Not meant to be set by hand.
+    point_cloud_recipes: dict[str, Any] = field(default_factory=dict)
+
     def __post_init__(self):
         super().__post_init__()
         self._apply_preset()
@@ -290,6 +297,16 @@ class TrajFMConfig(PreTrainedConfig):
             raise ValueError(f"trajfm needs an '{ACTION}' output feature; outputs are {sorted(outputs)}")
         if len(action.shape) != 1:
             raise ValueError(f"'{ACTION}' must be a 1-D vector, got shape {tuple(action.shape)}")
+
+    def set_dataset_feature_metadata(self, features: dict) -> None:
+        """Called by LeRobot's make_policy with the dataset's features: keep the cloud recipes."""
+        from ..processors.rgbd_to_point_cloud import RECIPE_INFO
+
+        self.point_cloud_recipes = {
+            key.removeprefix(POINT_CLOUD_PREFIX): dict(ft["info"][RECIPE_INFO])
+            for key, ft in features.items()
+            if key.startswith(POINT_CLOUD_PREFIX) and RECIPE_INFO in (ft.get("info") or {})
+        }
 
     # ----- LeRobot hooks -----
     def get_optimizer_preset(self) -> AdamWConfig:

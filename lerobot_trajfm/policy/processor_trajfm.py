@@ -1,8 +1,11 @@
 """Pre- and post-processors of the ``trajfm`` policy, built from LeRobot's processor steps.
 
-Pre-processing: rename -> add batch dim (LeRobot's, for state and images) -> add batch dim
-to point clouds -> device -> min-max normalisation to [-1, 1] of state, point-cloud
-channels and action (as DP3). Post-processing: unnormalise the action -> CPU.
+Pre-processing: rename -> add batch dim (LeRobot's, for state and images) -> build point
+clouds from RGB-D frames (when the training clouds came with a recipe, see
+:mod:`lerobot_trajfm.processors.rgbd_to_point_cloud`; observations that already hold clouds
+pass through) -> add batch dim to point clouds -> device -> min-max normalisation to
+[-1, 1] of state, point-cloud channels and action (as DP3). Post-processing: unnormalise
+the action -> CPU.
 
 Two things differ from LeRobot's default statistics, and both are fixed here, once, in the
 statistics the normaliser is built with (and saved with the checkpoint):
@@ -38,6 +41,7 @@ from lerobot.processor import (
 )
 from lerobot.processor.factory import make_policy_processor_pipelines
 
+from ..processors.rgbd_to_point_cloud import RGBDToPointCloudStep
 from .configuration_trajfm import POINT_CLOUD_PREFIX, TrajFMConfig
 
 logger = logging.getLogger(__name__)
@@ -143,6 +147,7 @@ def make_trajfm_pre_post_processors(
     input_steps = [
         RenameObservationsProcessorStep(rename_map={}),
         AddBatchDimensionProcessorStep(),
+        *([RGBDToPointCloudStep(cameras=config.point_cloud_recipes)] if config.point_cloud_recipes else []),
         AddPointCloudBatchDimStep(),
         DeviceProcessorStep(device=config.device),
         NormalizerProcessorStep(

@@ -55,6 +55,9 @@ class CameraCloudConfig:
         if not self.moving and self._calibration.extrinsics is None:
             raise ValueError("a static camera needs extrinsics in its calibration (or set moving=True)")
 
+    def to_dict(self) -> dict:
+        return {"calibration": self.calibration, "spec": self.spec, "depth_unit": self.depth_unit, "moving": self.moving}
+
 
 @ProcessorStepRegistry.register(name="trajfm_rgbd_to_point_cloud")
 @dataclass
@@ -163,3 +166,64 @@ def _channels_last(rgb: np.ndarray) -> np.ndarray:
     if rgb.shape[-3] == 3:
         return np.moveaxis(rgb, -3, -1)
     raise PointCloudError(f"colour frame must have 3 channels first or last, got shape {rgb.shape}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Calibration and recipes in dataset metadata (meta/info.json)
+# ----------------------------------------------------------------------------------------------
+# The depth feature ``observation.images.<cam>_depth`` carries the camera's calibration in its
+# ``info["calibration"]``: {"intrinsics": 3x3, "extrinsics": 4x4 camera-to-world (OpenCV axes) or
+# null, "pose_feature": "observation.camera_pose.<cam>" or null, "frame": "world" | "base"}.
+# A point-cloud feature ``observation.point_cloud.<cam>`` built from it carries its recipe in
+# ``info["point_cloud"]``: the CameraCloudConfig fields, so that the policy's saved
+# pre-processor rebuilds clouds at deployment exactly as they were built for training.
+CALIBRATION_INFO = "calibration"
+RECIPE_INFO = "point_cloud"
+
+
+def depth_cameras(features: dict) -> list[str]:
+    """Cameras with a depth feature ``observation.images.<cam>_depth`` (``is_depth_map``)."""
+    prefix, suffix = "observation.images.", "_depth"
+    return [
+        key[len(prefix) : -len(suffix)]
+        for key, ft in features.items()
+        if key.startswith(prefix) and key.endswith(suffix) and (ft.get("info") or {}).get("is_depth_map")
+    ]
+
+
+def camera_config_from_features(features: dict, camera: str, spec: PointCloudSpec, depth_unit: str = "mm") -> CameraCloudConfig:
+    """The CameraCloudConfig of ``camera`` from a dataset's features, with clear errors."""
+    depth_key = DEPTH_KEY.format(camera=camera)
+    if depth_key not in features:
+        raise ValueError(
+            f"camera '{camera}': the dataset has no depth feature '{depth_key}' (depth cameras: {depth_cameras(features)})"
+        )
+    if spec.use_rgb and RGB_KEY.format(camera=camera) not in features:
+        raise ValueError(f"camera '{camera}': use_rgb needs the colour feature '{RGB_KEY.format(camera=camera)}'")
+    calibration = (features[depth_key].get("info") or {}).get(CALIBRATION_INFO)
+    if not calibration or calibration.get("intrinsics") is None:
+        raise ValueError(
+            f"camera '{camera}': '{depth_key}' has no calibration (intrinsics) in its info in meta/info.json"
+        )
+    pose_feature = calibration.get("pose_feature")
+    if pose_feature is not None and pose_feature not in features:
+        raise ValueError(f"camera '{camera}': its pose feature '{pose_feature}' is not in the dataset")
+    if pose_feature is None and calibration.get("extrinsics") is None:
+        raise ValueError(
+            f"camera '{camera}': '{depth_key}' has neither static extrinsics nor a per-frame pose feature"
+        )
+    return CameraCloudConfig(
+        calibration=dict(calibration), spec=spec.to_dict(), depth_unit=depth_unit, moving=pose_feature is not None
+    )
+
+
+def point_cloud_feature(camera: str, cfg: CameraCloudConfig) -> dict:
+    """LeRobot dataset feature spec of a built cloud, carrying its recipe."""
+    recipe = cfg.to_dict()
+    names = ["point", "xyzrgb" if cfg._spec.use_rgb else "xyz"]
+    return {
+        "dtype": "float32",
+        "shape": (cfg._spec.num_points, cfg._spec.channels),
+        "names": names,
+        "info": {RECIPE_INFO: recipe},
+    }

@@ -1,0 +1,161 @@
+"""Build point clouds once for a whole RGB-D LeRobot dataset and store them as features.
+
+    lerobot-trajfm-build-point-clouds --root=data/drawer_rgbd --output_root=data/drawer_pc \
+        --num_points=512 --crop_min='[-0.5,0.25,0.005]' --crop_max='[0.5,1.05,0.6]'
+
+The source dataset is only read. The output is a new LeRobotDataset with the same episodes,
+state, action and other non-image features, plus ``observation.point_cloud.<camera>`` for
+every RGB-D camera, each carrying its recipe (calibration, crop, size, sampling) in
+``meta/info.json`` so that the trained policy's pre-processor rebuilds clouds the same way
+from live RGB-D frames. Images are not copied, so training never decodes video. The clouds
+are built by the same processor step the policy uses at deployment.
+
+A dataset that already holds point clouds is left alone (nothing to do). The output is
+written to a hidden sibling directory and moved into place only when complete.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..geometry.pointcloud import PointCloudSpec
+from .io import commit_output_dir, load_local_dataset, prepare_output_dir
+from ..processors.rgbd_to_point_cloud import (
+    DEPTH_KEY,
+    POSE_KEY,
+    RGB_KEY,
+    RGBDToPointCloudStep,
+    camera_config_from_features,
+    depth_cameras,
+    point_cloud_feature,
+)
+
+logger = logging.getLogger(__name__)
+
+BOOKKEEPING = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+
+
+@dataclass
+class BuildPointCloudsConfig:
+    root: Path | None = None  # the RGB-D source dataset (read only)
+    output_root: Path | None = None  # default: <root>_pointclouds
+    repo_id: str | None = None  # default: local/<root name>
+    output_repo_id: str | None = None  # default: <repo_id>_pointclouds
+    cameras: list[str] | None = None  # default: every camera with a depth feature
+    num_points: int = 512
+    crop_min: list[float] | None = None  # workspace box in the world/base frame, metres
+    crop_max: list[float] | None = None
+    depth_max: float = 10.0
+    sampling: str = "fps"  # "fps" or "uniform"
+    use_rgb: bool = True
+    seed: int = 0
+    overwrite: bool = False  # replace an existing output dataset (never the source)
+
+
+def build_step(features: dict, cameras: list[str], spec: PointCloudSpec) -> RGBDToPointCloudStep:
+    configs = {camera: camera_config_from_features(features, camera, spec) for camera in cameras}
+    return RGBDToPointCloudStep(cameras={name: cfg.to_dict() for name, cfg in configs.items()})
+
+
+def frame_observation(frame: dict, cameras: list[str], features: dict) -> dict:
+    """The RGB-D inputs of one dataset frame, as the processor step reads them."""
+    observation = {}
+    for camera in cameras:
+        for key in (RGB_KEY.format(camera=camera), DEPTH_KEY.format(camera=camera), POSE_KEY.format(camera=camera)):
+            if key in frame:
+                observation[key] = frame[key]
+    return observation
+
+
+def build_point_clouds(cfg: BuildPointCloudsConfig) -> Path:
+    if cfg.root is None:
+        raise ValueError("--root (the RGB-D dataset) is required")
+    source = load_local_dataset(cfg.root, cfg.repo_id)  # LeRobot loads depth in millimetres
+    features = source.meta.features
+    existing = [k for k in features if k.startswith("observation.point_cloud.")]
+    if existing:
+        logger.info("%s already holds point clouds %s; nothing to build", cfg.root, existing)
+        return Path(cfg.root)
+
+    cameras = cfg.cameras or depth_cameras(features)
+    if not cameras:
+        raise ValueError(f"{cfg.root} has no depth features (observation.images.<camera>_depth)")
+    spec = PointCloudSpec(
+        num_points=cfg.num_points,
+        crop_min=tuple(cfg.crop_min) if cfg.crop_min is not None else None,
+        crop_max=tuple(cfg.crop_max) if cfg.crop_max is not None else None,
+        depth_max=cfg.depth_max,
+        sampling=cfg.sampling,
+        use_rgb=cfg.use_rgb,
+        seed=cfg.seed,
+    )
+    step = build_step(features, cameras, spec)
+
+    output_root = Path(cfg.output_root or f"{Path(cfg.root)}_pointclouds")
+    partial = prepare_output_dir(output_root, overwrite=cfg.overwrite, protect=(Path(cfg.root),))
+    copied = {
+        key: dict(ft)
+        for key, ft in features.items()
+        if key not in BOOKKEEPING and ft["dtype"] not in ("image", "video")
+    }
+    new_features = {**copied, **{f"observation.point_cloud.{c}": point_cloud_feature(c, step._configs[c]) for c in cameras}}
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = LeRobotDataset.create(
+        repo_id=cfg.output_repo_id or f"{source.repo_id}_pointclouds",
+        fps=source.fps,
+        features=new_features,
+        root=partial,
+        robot_type=source.meta.robot_type,
+        use_videos=False,
+    )
+    try:
+        episode = None
+        for index in tqdm(range(len(source)), desc="Building point clouds", unit="frame"):
+            frame = source[index]
+            frame_episode = int(frame["episode_index"])
+            if episode is not None and frame_episode != episode:
+                out.save_episode()
+            episode = frame_episode
+            clouds = step.observation(frame_observation(frame, cameras, features))
+            row = {key: _numpy(frame[key], copied[key]) for key in copied}
+            row.update({k: v.numpy() for k, v in clouds.items() if k.startswith("observation.point_cloud.")})
+            row["task"] = frame["task"]
+            out.add_frame(row)
+        if episode is not None:
+            out.save_episode()
+        out.finalize()
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    commit_output_dir(partial, output_root)
+    logger.info(
+        "Wrote %d episodes / %d frames with clouds %s to %s",
+        source.num_episodes, len(source), [f"observation.point_cloud.{c}" for c in cameras], output_root,
+    )  # fmt: skip
+    return output_root
+
+
+def _numpy(value, feature: dict) -> np.ndarray:
+    array = value.numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+    dtype = np.dtype(feature["dtype"]) if feature["dtype"] not in ("string",) else None
+    array = array.astype(dtype) if dtype is not None else array
+    return array.reshape(tuple(feature["shape"]))
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    build_point_clouds(draccus.parse(BuildPointCloudsConfig))
+
+
+if __name__ == "__main__":
+    main()

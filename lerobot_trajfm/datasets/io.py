@@ -1,0 +1,39 @@
+"""Safe local dataset I/O: load by path, write into a hidden directory, move into place when done."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+
+def load_local_dataset(root: Path, repo_id: str | None = None, **kwargs):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"{root} is not a LeRobot dataset (no meta/info.json)")
+    return LeRobotDataset(repo_id or f"local/{root.name}", root=root, **kwargs)
+
+
+def prepare_output_dir(output_root: Path, *, overwrite: bool, protect: tuple[Path, ...] = ()) -> Path:
+    """Check the destination and return the hidden partial directory to write into."""
+    output_root = Path(output_root).resolve()
+    for path in protect:
+        if output_root == Path(path).resolve():
+            raise ValueError(f"output {output_root} is the source dataset; refusing to write into it")
+    if output_root.exists() and not overwrite:
+        raise FileExistsError(f"{output_root} already exists; pass --overwrite=true to replace it")
+    partial = output_root.parent / f".{output_root.name}.partial-{os.getpid()}"
+    if partial.exists():
+        shutil.rmtree(partial)
+    output_root.parent.mkdir(parents=True, exist_ok=True)
+    return partial
+
+
+def commit_output_dir(partial: Path, output_root: Path) -> None:
+    """Move a completed dataset into place (replacing an old one only now)."""
+    output_root = Path(output_root).resolve()
+    if output_root.exists():
+        shutil.rmtree(output_root)
+    partial.rename(output_root)

@@ -1,0 +1,5 @@
+"""Environments for lerobot-eval / lerobot-train: ``metaworld_rgbd``."""
+
+from .configs import MetaworldRGBDEnvConfig
+
+__all__ = ["MetaworldRGBDEnvConfig"]

@@ -1,0 +1,74 @@
+"""LeRobot env configs registered by this plugin (``--env.type=metaworld_rgbd``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+
+@EnvConfig.register_subclass("metaworld_rgbd")
+@dataclass
+class MetaworldRGBDEnvConfig(EnvConfig):
+    """MetaWorld v3 with RGB + metric depth + calibration from several cameras.
+
+    Args:
+        task: a MetaWorld v3 task ("drawer-open-v3"), one of LeRobot's task groups ("easy",
+            "medium", "hard", "very_hard") or a comma-separated list of either.
+        cameras: rendered cameras; ``corner2`` is the agent view, ``gripperPOV`` the
+            eye-in-hand view that moves with the gripper.
+        image_size: square image size of every camera (DP3 uses 128).
+        visualization_size: size of the frames lerobot-eval writes to its videos.
+        fast_render: shadows, reflections and multi-sampling off (~17 ms instead of ~100 ms
+            per RGB-D pair at 128x128 measured here).
+        episode_length: step limit per episode (MetaWorld's is 500).
+    """
+
+    task: str = "drawer-open-v3"
+    fps: int = 80  # MetaWorld's control rate (frame_skip 5 x 2.5 ms)
+    cameras: list[str] = field(default_factory=lambda: ["corner2", "gripperPOV"])
+    image_size: int = 128
+    visualization_size: int = 256
+    fast_render: bool = True
+    episode_length: int = 500
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        try:
+            from .metaworld_rgbd import metaworld_tasks
+        except ImportError as error:  # metaworld is an optional extra
+            raise ImportError(
+                "env.type=metaworld_rgbd needs MetaWorld: pip install 'lerobot_policy_trajfm[metaworld]'"
+            ) from error
+        metaworld_tasks(self.task)  # a clear error for unknown task names, at parse time
+        if not self.cameras:
+            raise ValueError("env.cameras must name at least one camera")
+        h = w = self.image_size
+        self.features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,))}
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(4,))
+        for cam in self.cameras:
+            self.features[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 3))
+            self.features_map[f"pixels/{cam}"] = f"observation.images.{cam}"
+            self.features[f"images.{cam}_depth"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 1))
+            self.features_map[f"images.{cam}_depth"] = f"observation.images.{cam}_depth"
+            self.features[f"camera_pose.{cam}"] = PolicyFeature(type=FeatureType.STATE, shape=(4, 4))
+            self.features_map[f"camera_pose.{cam}"] = f"observation.camera_pose.{cam}"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "cameras": tuple(self.cameras),
+            "image_size": self.image_size,
+            "visualization_size": self.visualization_size,
+            "fast_render": self.fast_render,
+            "max_episode_steps": self.episode_length,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        from .metaworld_rgbd import create_metaworld_rgbd_envs
+
+        return create_metaworld_rgbd_envs(self.task, n_envs, self.gym_kwargs, use_async_envs=use_async_envs)
