@@ -20,12 +20,19 @@ special case.
 
 from __future__ import annotations
 
-import numpy as np
-from gymnasium import spaces
+import os
 
-from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, MetaworldEnv
+# Headless machines: render offscreen with EGL unless the user chose a backend (must happen
+# before mujoco is first imported).
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    os.environ["MUJOCO_GL"] = "egl"
 
-from ..geometry.pointcloud import intrinsics_from_fovy, opengl_to_opencv_pose, rotate_image_180
+import numpy as np  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+
+from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, MetaworldEnv  # noqa: E402
+
+from ..geometry.pointcloud import intrinsics_from_fovy, opengl_to_opencv_pose, rotate_image_180  # noqa: E402
 
 DEFAULT_CAMERAS = ("corner2", "gripperPOV")
 # Workspace box (world frame, metres) that keeps the drawer, objects and gripper of the
