@@ -11,6 +11,7 @@ LeRobot imports it by itself through the ``lerobot_policy_trajfm`` distribution.
 from .envs import MetaworldRGBDEnvConfig
 from .policy import TrajFMConfig, TrajFMPolicy, make_trajfm_pre_post_processors
 from .processors.rgbd_to_point_cloud import RGBDToPointCloudStep
+from . import robots  # noqa: F401  registers the robots franka_fr3 and spot
 
 __version__ = "0.1.0"
 

@@ -28,7 +28,6 @@ def common_args(root: Path, out: Path, steps: int = 4) -> list[str]:
     return [
         "--policy.type=trajfm",
         "--policy.down_dims=[32,64]",
-        "--policy.push_to_hub=false",
         "--policy.device=cpu",
         "--dataset.repo_id=local/toy_pointcloud",
         f"--dataset.root={root}",
@@ -104,8 +103,10 @@ def test_push_to_hub_uploads_config_weights_and_both_processors(toy_dataset_root
     monkeypatch.setattr("lerobot.policies.pretrained.HfApi", FakeApi)
     monkeypatch.setattr("lerobot.utils.hub.HfApi", FakeApi)
     monkeypatch.setattr("huggingface_hub.ModelCard.validate", lambda self, *a, **k: None)
-    args = [a for a in common_args(toy_dataset_root, tmp_path / "push", steps=2) if "push_to_hub" not in a]
-    monkeypatch.setattr(sys, "argv", ["lerobot-train", *args, "--policy.repo_id=someone/trajfm-toy"])
+    args = common_args(toy_dataset_root, tmp_path / "push", steps=2)
+    monkeypatch.setattr(
+        sys, "argv", ["lerobot-train", *args, "--policy.push_to_hub=true", "--policy.repo_id=someone/trajfm-toy"]
+    )
     lerobot_train.main()
 
     assert [u["repo_id"] for u in uploads] == ["someone/trajfm-toy"] * 3

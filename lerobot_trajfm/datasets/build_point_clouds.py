@@ -4,7 +4,7 @@
         --num_points=512 --crop_min='[-0.5,0.25,0.005]' --crop_max='[0.5,1.05,0.6]'
 
 The source dataset is only read. The output is a new LeRobotDataset with the same episodes,
-state, action and other non-image features, plus ``observation.point_cloud.<camera>`` for
+state, action and other non-image features (camera poses excepted), plus ``observation.point_cloud.<camera>`` for
 every RGB-D camera, each carrying its recipe (calibration, crop, size, sampling) in
 ``meta/info.json`` so that the trained policy's pre-processor rebuilds clouds the same way
 from live RGB-D frames. Images are not copied, so training never decodes video. The clouds
@@ -41,6 +41,7 @@ from ..processors.rgbd_to_point_cloud import (
 logger = logging.getLogger(__name__)
 
 BOOKKEEPING = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+POSE_PREFIX = POSE_KEY.split("{")[0]
 
 
 @dataclass
@@ -67,7 +68,7 @@ def build_step(features: dict, cameras: list[str], spec: PointCloudSpec) -> RGBD
 
 def frame_observation(frame: dict, cameras: list[str], features: dict) -> dict:
     """The RGB-D inputs of one dataset frame, as the processor step reads them."""
-    observation = {}
+    observation = {"observation.state": frame["observation.state"]} if "observation.state" in frame else {}
     for camera in cameras:
         for key in (RGB_KEY.format(camera=camera), DEPTH_KEY.format(camera=camera), POSE_KEY.format(camera=camera)):
             if key in frame:
@@ -101,10 +102,12 @@ def build_point_clouds(cfg: BuildPointCloudsConfig) -> Path:
 
     output_root = Path(cfg.output_root or f"{Path(cfg.root)}_pointclouds")
     partial = prepare_output_dir(output_root, overwrite=cfg.overwrite, protect=(Path(cfg.root),))
+    # Everything but images, depth and camera poses (those are consumed by the clouds; every
+    # copied column costs data-loading time at training).
     copied = {
         key: dict(ft)
         for key, ft in features.items()
-        if key not in BOOKKEEPING and ft["dtype"] not in ("image", "video")
+        if key not in BOOKKEEPING and ft["dtype"] not in ("image", "video") and not key.startswith(POSE_PREFIX)
     }
     new_features = {**copied, **{f"observation.point_cloud.{c}": point_cloud_feature(c, step._configs[c]) for c in cameras}}
 
@@ -153,7 +156,9 @@ def _numpy(value, feature: dict) -> np.ndarray:
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    from lerobot.utils.utils import init_logging
+
+    init_logging()  # LeRobot's console logging (INFO), as its own CLIs
     build_point_clouds(draccus.parse(BuildPointCloudsConfig))
 
 

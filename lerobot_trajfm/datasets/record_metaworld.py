@@ -184,7 +184,9 @@ def record(cfg: RecordMetaworldConfig) -> Path:
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    from lerobot.utils.utils import init_logging
+
+    init_logging()  # LeRobot's console logging (INFO), as its own CLIs
     record(draccus.parse(RecordMetaworldConfig))
 
 

@@ -117,6 +117,18 @@ def check_pose(pose, name: str = "pose") -> np.ndarray:
     return pose
 
 
+def pose_from_xyz_quat(values: np.ndarray) -> np.ndarray:
+    """(..., 7) position + unit quaternion (x, y, z, qx, qy, qz, qw) -> (..., 4, 4) poses."""
+    from scipy.spatial.transform import Rotation
+
+    values = np.asarray(values, dtype=np.float64)
+    flat = values.reshape(-1, 7)
+    pose = np.tile(np.eye(4), (len(flat), 1, 1))
+    pose[:, :3, :3] = Rotation.from_quat(flat[:, 3:7]).as_matrix()
+    pose[:, :3, 3] = flat[:, :3]
+    return pose.reshape(*values.shape[:-1], 4, 4)
+
+
 def intrinsics_from_fovy(fovy_deg: float, height: int, width: int) -> np.ndarray:
     """K of a pinhole camera with vertical field of view ``fovy`` and square pixels (MuJoCo)."""
     f = height / (2.0 * np.tan(np.deg2rad(fovy_deg) / 2.0))

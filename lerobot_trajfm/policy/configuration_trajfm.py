@@ -89,6 +89,10 @@ class TrajFMConfig(PreTrainedConfig):
         ddpm_num_train_timesteps (100), ddpm_beta_schedule ("squaredcos_cap_v2"),
         ddpm_prediction_type ("sample"), ddpm_clip_sample (True), ddpm_clip_sample_range (1).
 
+    Hub:
+        push_to_hub: push the final checkpoint at the end of lerobot-train (needs repo_id);
+            off by default, unlike LeRobot's base config.
+
     Preset:
         preset: "paper" (default) or "cpu". "cpu" sets down_dims=(64, 128, 256) if down_dims
             is left at its paper value; nothing else changes.
@@ -167,6 +171,11 @@ class TrajFMConfig(PreTrainedConfig):
     scheduler_warmup_steps: int = 500
 
     preset: str = "paper"
+
+    # LeRobot defaults to pushing at the end of training, which makes a plain
+    # `lerobot-train --policy.type=trajfm ...` fail without a repo id (and offline). Pushing
+    # is opt-in here: --policy.push_to_hub=true --policy.repo_id=<user>/<name>.
+    push_to_hub: bool = False
 
     # How each camera's cloud was built from RGB-D frames (calibration, crop, size,
     # sampling). Filled from the training dataset's meta/info.json by LeRobot's make_policy

@@ -6,9 +6,14 @@ For each configured camera ``<cam>`` it reads
   (..., H, W, 3) uint8;
 - ``observation.images.<cam>_depth``: depth, (..., 1, H, W) or (..., H, W), in ``depth_unit``
   (LeRobot loads and robots send millimetres by default);
-- the camera pose: ``observation.camera_pose.<cam>`` (..., 4, 4) when the camera moves, else
-  the static extrinsics of its calibration; and ``observation.camera_intrinsics.<cam>``
-  (..., 3, 3) if present, else the calibrated intrinsics;
+- the camera pose: the static extrinsics of its calibration; or, for a camera that moves
+  (calibration without extrinsics), ``observation.camera_pose.<cam>`` (..., 4, 4) when the
+  observation has it, else the pose derived from the proprioception, ``observation.state``
+  (the link pose x, y, z, qx, qy, qz, qw at the calibration's ``link_pose_index``) times
+  the calibration's ``hand_eye`` transform (robots cannot stream a 4x4 pose through
+  LeRobot 0.6's recording and rollout loops, but they do stream the state);
+- ``observation.camera_intrinsics.<cam>`` (..., 3, 3) if present, else the calibrated
+  intrinsics;
 
 and writes ``observation.point_cloud.<cam>`` (..., N, 3 | 6) float32. An observation that
 already holds the cloud is left as it is, so the same saved pipeline serves training on a
@@ -28,13 +33,20 @@ import torch
 from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 
-from ..geometry.pointcloud import CameraCalibration, PointCloudError, PointCloudSpec, rgbd_to_point_cloud
+from ..geometry.pointcloud import (
+    CameraCalibration,
+    PointCloudError,
+    PointCloudSpec,
+    pose_from_xyz_quat,
+    rgbd_to_point_cloud,
+)
 
 POINT_CLOUD_KEY = "observation.point_cloud.{camera}"
 RGB_KEY = "observation.images.{camera}"
 DEPTH_KEY = "observation.images.{camera}_depth"
 POSE_KEY = "observation.camera_pose.{camera}"
 INTRINSICS_KEY = "observation.camera_intrinsics.{camera}"
+STATE_KEY = "observation.state"
 DEPTH_UNITS = {"m": 1.0, "mm": 1e-3}
 
 
@@ -45,7 +57,7 @@ class CameraCloudConfig:
     calibration: dict
     spec: dict = field(default_factory=dict)
     depth_unit: str = "mm"
-    moving: bool = False  # read the pose from observation.camera_pose.<cam> every frame
+    moving: bool = False  # no static extrinsics: a per-frame pose (observed or from the state)
 
     def __post_init__(self):
         if self.depth_unit not in DEPTH_UNITS:
@@ -54,6 +66,10 @@ class CameraCloudConfig:
         self._spec = PointCloudSpec(**self.spec)
         if not self.moving and self._calibration.extrinsics is None:
             raise ValueError("a static camera needs extrinsics in its calibration (or set moving=True)")
+        self._hand_eye = self.calibration.get("hand_eye")
+        self._link_pose_index = self.calibration.get("link_pose_index")
+        if self._hand_eye is not None:
+            self._hand_eye = np.asarray(self._hand_eye, dtype=np.float64)
 
     def to_dict(self) -> dict:
         return {"calibration": self.calibration, "spec": self.spec, "depth_unit": self.depth_unit, "moving": self.moving}
@@ -102,8 +118,8 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
             if rgb_key not in observation:
                 raise KeyError(f"camera '{camera}': use_rgb is set but the observation has no colour '{rgb_key}'")
             rgb = _channels_last(_to_numpy(observation[rgb_key])).reshape(frames, *size, 3)
-        poses = self._per_frame(observation, POSE_KEY.format(camera=camera), (4, 4), frames, required=cfg.moving, camera=camera)
-        intrinsics = self._per_frame(observation, INTRINSICS_KEY.format(camera=camera), (3, 3), frames, required=False, camera=camera)
+        poses = self._poses(observation, camera, cfg, frames)
+        intrinsics = self._per_frame(observation, INTRINSICS_KEY.format(camera=camera), (3, 3), frames, camera=camera)
         clouds = []
         for i in range(frames):
             calibration = cfg._calibration
@@ -122,11 +138,27 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
         cloud = torch.from_numpy(np.stack(clouds))
         return cloud.reshape(*lead, *cloud.shape[1:])
 
+    def _poses(self, observation: dict, camera: str, cfg: CameraCloudConfig, frames: int) -> np.ndarray | None:
+        """Per-frame camera-to-world poses of a moving camera; None for a static one."""
+        if not cfg.moving:
+            return None
+        key = POSE_KEY.format(camera=camera)
+        if key in observation:
+            return self._per_frame(observation, key, (4, 4), frames, camera=camera)
+        if cfg._hand_eye is not None and cfg._link_pose_index is not None and STATE_KEY in observation:
+            state = _to_numpy(observation[STATE_KEY]).astype(np.float64)
+            state = state.reshape(-1, state.shape[-1])
+            if len(state) != frames:
+                raise PointCloudError(f"camera '{camera}': {len(state)} states for {frames} depth frames")
+            return pose_from_xyz_quat(state[:, cfg._link_pose_index]) @ cfg._hand_eye
+        raise KeyError(
+            f"camera '{camera}' moves but the observation has neither its pose '{key}' nor the state "
+            f"'{STATE_KEY}' with a hand-eye calibration to derive it"
+        )
+
     @staticmethod
-    def _per_frame(observation, key, shape, frames, *, required, camera) -> np.ndarray | None:
+    def _per_frame(observation, key, shape, frames, *, camera) -> np.ndarray | None:
         if key not in observation:
-            if required:
-                raise KeyError(f"camera '{camera}' moves but the observation has no pose '{key}'")
             return None
         value = _to_numpy(observation[key]).astype(np.float64)
         if value.shape[-2:] != shape:
@@ -208,13 +240,14 @@ def camera_config_from_features(features: dict, camera: str, spec: PointCloudSpe
     pose_feature = calibration.get("pose_feature")
     if pose_feature is not None and pose_feature not in features:
         raise ValueError(f"camera '{camera}': its pose feature '{pose_feature}' is not in the dataset")
-    if pose_feature is None and calibration.get("extrinsics") is None:
+    from_state = calibration.get("hand_eye") is not None and calibration.get("link_pose_index") is not None
+    moving = calibration.get("extrinsics") is None
+    if moving and pose_feature is None and not from_state:
         raise ValueError(
-            f"camera '{camera}': '{depth_key}' has neither static extrinsics nor a per-frame pose feature"
+            f"camera '{camera}': '{depth_key}' has neither static extrinsics, nor a per-frame pose feature, "
+            "nor a hand-eye calibration (hand_eye + link_pose_index) to derive its pose from the state"
         )
-    return CameraCloudConfig(
-        calibration=dict(calibration), spec=spec.to_dict(), depth_unit=depth_unit, moving=pose_feature is not None
-    )
+    return CameraCloudConfig(calibration=dict(calibration), spec=spec.to_dict(), depth_unit=depth_unit, moving=moving)
 
 
 def point_cloud_feature(camera: str, cfg: CameraCloudConfig) -> dict:

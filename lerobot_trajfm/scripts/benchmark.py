@@ -43,6 +43,7 @@ class BenchmarkConfig:
     train_repeats: int = 5
     inference_repeats: int = 10
     warmup: int = 2
+    aux_batch_fraction: float = 1.0  # trajfm's rollout terms on part of the batch (1.0 = paper)
     device: str = "cpu"
     threads: int | None = None  # torch.set_num_threads; default: torch's choice
     seed: int = 0
@@ -95,7 +96,8 @@ def benchmark_training(cfg: BenchmarkConfig, n_points: int) -> dict:
     results = {}
     for objective in ("trajfm", "consistency_fm", "ddpm"):
         torch.manual_seed(cfg.seed)
-        policy = _policy(cfg, n_points, objective=objective).train()
+        extra = {"aux_batch_fraction": cfg.aux_batch_fraction} if objective == "trajfm" else {}
+        policy = _policy(cfg, n_points, objective=objective, **extra).train()
         optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
         batch = _batch(policy, cfg.batch_size, cfg.device, with_action=True)
 
@@ -117,7 +119,6 @@ def benchmark_training(cfg: BenchmarkConfig, n_points: int) -> dict:
         if cfg.device.startswith("cuda"):
             results[objective]["peak_mem_GB"] = torch.cuda.max_memory_allocated() / 1e9
         logging.info("train %-15s %.3f s/step", objective, results[objective]["step_s_median"])
-        del policy, optimizer
     results["trajfm_over_consistency_fm"] = (
         results["trajfm"]["step_s_median"] / results["consistency_fm"]["step_s_median"]
     )
@@ -170,6 +171,7 @@ def format_tables(result: dict) -> str:
     c, train, infer = result["config"], result["train"], result["inference"]
     lines = [
         f"preset={c['preset']} batch={c['batch_size']} points/camera={c['n_points']} cameras={len(c['cameras'])} "
+        f"aux_batch_fraction={c['aux_batch_fraction']} "
         f"device={c['device']} threads={result['machine']['threads']}",
         "",
         "| objective | params (M) | train step (s, median) |",
@@ -189,7 +191,9 @@ def format_tables(result: dict) -> str:
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    from lerobot.utils.utils import init_logging
+
+    init_logging()  # LeRobot's console logging (INFO), as its own CLIs
     run(draccus.parse(BenchmarkConfig))
 
 

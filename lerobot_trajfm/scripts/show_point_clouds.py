@@ -11,7 +11,6 @@ one 3D view and from the top, next to the colour images when the source has them
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -125,7 +124,9 @@ def from_env(cfg: ShowPointCloudsConfig):
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    from lerobot.utils.utils import init_logging
+
+    init_logging()  # LeRobot's console logging (INFO), as its own CLIs
     cfg = draccus.parse(ShowPointCloudsConfig)
     if (cfg.root is None) == (cfg.env_task is None):
         raise SystemExit("give exactly one of --root (a dataset) or --env_task (a MetaWorld task)")
