@@ -17,7 +17,6 @@ written to a hidden sibling directory and moved into place only when complete.
 from __future__ import annotations
 
 import logging
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from ..geometry.pointcloud import PointCloudSpec
-from .io import commit_output_dir, load_local_dataset, prepare_output_dir
+from .io import atomic_dataset_dir, load_local_dataset
 from ..processors.rgbd_to_point_cloud import (
     DEPTH_KEY,
     POSE_KEY,
@@ -101,7 +100,6 @@ def build_point_clouds(cfg: BuildPointCloudsConfig) -> Path:
     step = build_step(features, cameras, spec)
 
     output_root = Path(cfg.output_root or f"{Path(cfg.root)}_pointclouds")
-    partial = prepare_output_dir(output_root, overwrite=cfg.overwrite, protect=(Path(cfg.root),))
     # Everything but images, depth and camera poses (those are consumed by the clouds; every
     # copied column costs data-loading time at training).
     copied = {
@@ -113,15 +111,15 @@ def build_point_clouds(cfg: BuildPointCloudsConfig) -> Path:
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    out = LeRobotDataset.create(
-        repo_id=cfg.output_repo_id or f"{source.repo_id}_pointclouds",
-        fps=source.fps,
-        features=new_features,
-        root=partial,
-        robot_type=source.meta.robot_type,
-        use_videos=False,
-    )
-    try:
+    with atomic_dataset_dir(output_root, overwrite=cfg.overwrite, protect=(Path(cfg.root),)) as partial:
+        out = LeRobotDataset.create(
+            repo_id=cfg.output_repo_id or f"{source.repo_id}_pointclouds",
+            fps=source.fps,
+            features=new_features,
+            root=partial,
+            robot_type=source.meta.robot_type,
+            use_videos=False,
+        )
         episode = None
         for index in tqdm(range(len(source)), desc="Building point clouds", unit="frame"):
             frame = source[index]
@@ -137,10 +135,6 @@ def build_point_clouds(cfg: BuildPointCloudsConfig) -> Path:
         if episode is not None:
             out.save_episode()
         out.finalize()
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    commit_output_dir(partial, output_root)
     logger.info(
         "Wrote %d episodes / %d frames with clouds %s to %s",
         source.num_episodes, len(source), [f"observation.point_cloud.{c}" for c in cameras], output_root,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -37,3 +39,17 @@ def commit_output_dir(partial: Path, output_root: Path) -> None:
     if output_root.exists():
         shutil.rmtree(output_root)
     partial.rename(output_root)
+
+
+@contextmanager
+def atomic_dataset_dir(output_root: Path, *, overwrite: bool, protect: tuple[Path, ...] = ()) -> Iterator[Path]:
+    """Write a dataset into a hidden sibling directory; move it into place only if the block
+    completes, delete it if the block raises. An existing dataset is replaced only with
+    ``overwrite`` and only at the very end."""
+    partial = prepare_output_dir(output_root, overwrite=overwrite, protect=protect)
+    try:
+        yield partial
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    commit_output_dir(partial, output_root)

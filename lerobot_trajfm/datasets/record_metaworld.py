@@ -28,7 +28,7 @@ import draccus
 import numpy as np
 from tqdm import tqdm
 
-from .io import commit_output_dir, prepare_output_dir
+from .io import atomic_dataset_dir
 
 logger = logging.getLogger(__name__)
 
@@ -126,11 +126,10 @@ def record(cfg: RecordMetaworldConfig) -> Path:
         raise ValueError("--root is required (where to write the dataset)")
     tasks = metaworld_tasks(cfg.task)
     root = Path(cfg.root)
-    partial = prepare_output_dir(root, overwrite=cfg.overwrite)
     max_attempts = cfg.max_attempts or 2 * cfg.num_episodes + 5
     dataset = None
     summary: dict = {"config": {**asdict(cfg), "root": str(root)}, "tasks": {}}
-    try:
+    with atomic_dataset_dir(root, overwrite=cfg.overwrite) as partial:
         for task in tasks:
             env = MetaworldRGBDEnv(
                 task, cameras=tuple(cfg.cameras), image_size=cfg.image_size, max_episode_steps=cfg.max_episode_steps
@@ -172,12 +171,6 @@ def record(cfg: RecordMetaworldConfig) -> Path:
                 )
         dataset.finalize()
         (partial / "meta" / "trajfm_recording.json").write_text(json.dumps(summary, indent=2))
-    except BaseException:
-        import shutil
-
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    commit_output_dir(partial, root)
     total = sum(len(t["kept"]) for t in summary["tasks"].values())
     logger.info("Wrote %d episodes to %s", total, root)
     return root

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -30,7 +29,7 @@ import draccus
 import numpy as np
 from tqdm import tqdm
 
-from ..datasets.io import commit_output_dir, prepare_output_dir
+from ..datasets.io import atomic_dataset_dir
 from .dataset_format import DEPTH, EYE_IN_HAND_FRAMES, IMAGE, POSE, dataset_features
 from .embodiments import EMBODIMENTS, embodiment
 from .synthetic import MIN_FRAMES, generate_episode
@@ -87,10 +86,9 @@ def make_dataset(cfg: MakeRobotDatasetConfig) -> Path:
         raise ValueError("--root is required (where to write the dataset)")
     emb = embodiment(cfg.robot)
     root = Path(cfg.root)
-    partial = prepare_output_dir(root, overwrite=cfg.overwrite)
     h, w = cfg.image_height, cfg.image_width
     summary: dict = {"config": {**asdict(cfg), "root": str(root)}, "robot": emb.description, "episodes": []}
-    try:
+    with atomic_dataset_dir(root, overwrite=cfg.overwrite) as partial:
         features = dataset_features(emb, h, w, video=cfg.video, eye_in_hand_frame=cfg.eye_in_hand_frame)
         dataset = LeRobotDataset.create(
             repo_id=cfg.repo_id or f"local/synthetic_{cfg.robot}",
@@ -120,10 +118,6 @@ def make_dataset(cfg: MakeRobotDatasetConfig) -> Path:
             summary["episodes"].append({"index": index, **episode.describe()})
         dataset.finalize()
         (partial / "meta" / "trajfm_synthetic.json").write_text(json.dumps(summary, indent=2))
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    commit_output_dir(partial, root)
     logger.info(
         "Wrote %d synthetic %s episodes x %d frames (%dx%d RGB-D, eye-in-hand frame %s) to %s",
         cfg.num_episodes, emb.name, cfg.frames_per_episode, h, w, cfg.eye_in_hand_frame, root,
