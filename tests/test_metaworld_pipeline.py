@@ -209,7 +209,7 @@ def test_policy_preprocessor_builds_the_training_clouds_from_live_env_frames(dem
     env = MetaworldRGBDEnv("drawer-open-v3", image_size=IMAGE)
     try:
         obs, _ = env.reset(seed=0)  # the first demo's initial state
-        batch = preprocess_observation({k: (v if k != "pixels" else v) for k, v in _batch_of_one(obs).items()})
+        batch = preprocess_observation(_batch_of_one(obs))
     finally:
         env.close()
     live = rgbd_step.observation(batch)

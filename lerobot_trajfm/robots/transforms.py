@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry.pointcloud import pose_from_xyz_quat  # noqa: F401  (re-exported: one implementation)
+
 
 def rot_x(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
@@ -109,9 +111,6 @@ def matrix_from_quat(quat) -> np.ndarray:
     )
 
 
-def pose_from_xyz_quat(values) -> np.ndarray:
-    values = np.asarray(values, dtype=np.float64)
-    return transform(matrix_from_quat(values[3:7]), values[:3])
 
 
 def xyz_quat_from_pose(pose: np.ndarray) -> np.ndarray:
