@@ -3,7 +3,9 @@
 Importing this package registers with LeRobot:
 - the policy type ``trajfm`` (``--policy.type=trajfm``) and its processor steps
   (``trajfm_point_cloud_batch``, ``trajfm_rgbd_to_point_cloud``);
-- the environment ``metaworld_rgbd`` (``--env.type=metaworld_rgbd``).
+- the environment ``metaworld_rgbd`` (``--env.type=metaworld_rgbd``);
+- a column-wise read path for LeRobot's dataset reader on this plugin's point-cloud
+  datasets (:mod:`lerobot_trajfm.datasets.column_cache`; items are unchanged, only faster).
 
 LeRobot imports it by itself through the ``lerobot_policy_trajfm`` distribution.
 """
@@ -12,6 +14,9 @@ from .envs import MetaworldRGBDEnvConfig
 from .policy import TrajFMConfig, TrajFMPolicy, make_trajfm_pre_post_processors
 from .processors.rgbd_to_point_cloud import RGBDToPointCloudStep
 from . import robots  # noqa: F401  registers the robots franka_fr3 and spot
+from .datasets import column_cache as _column_cache
+
+_column_cache.install()
 
 __version__ = "0.1.0"
 

@@ -173,6 +173,24 @@ def test_builder_writes_clouds_with_their_recipe_and_leaves_the_source_alone(dem
         build_point_clouds(BuildPointCloudsConfig(root=demos, output_root=demos, overwrite=True))
 
 
+def test_column_cache_gives_lerobots_items_on_rgbd_and_cloud_datasets(demos, clouds, monkeypatch):
+    """RGB video, exact-depth image columns and per-frame poses: videos and images stay on
+    LeRobot's path, the numeric columns come from the cache; every item is unchanged."""
+    from test_column_cache import _items, assert_identical
+
+    from lerobot_trajfm.datasets import column_cache
+
+    monkeypatch.setenv(column_cache.ENV_MODE, "all")
+    for root in (demos, clouds):
+        fast = _items(root)
+        column_cache.uninstall()
+        try:
+            reference = _items(root)
+        finally:
+            column_cache.install()
+        assert_identical(reference, fast)
+
+
 def test_builder_errors_name_the_camera(demos, tmp_path):
     with pytest.raises(PointCloudError, match="corner2: the crop box"):
         build_point_clouds(
