@@ -72,3 +72,62 @@ class MetaworldRGBDEnvConfig(EnvConfig):
         from .metaworld_rgbd import create_metaworld_rgbd_envs
 
         return create_metaworld_rgbd_envs(self.task, n_envs, self.gym_kwargs, use_async_envs=use_async_envs)
+
+
+@EnvConfig.register_subclass("fr3_kitchen_rgbd")
+@dataclass
+class FR3KitchenRGBDEnvConfig(EnvConfig):
+    """The Franka FR3 in the Franka Kitchen (MuJoCo), RGB-D from two cameras, two-phase task.
+
+    Args:
+        task: "microwave-kettle" (S1 open the microwave, S2 kettle onto the top-left burner).
+        cameras: ``agentview`` (static, D435-like) and ``eye_in_hand`` (D405-like, on the hand).
+        image_height, image_width: camera image size (the recorder's default 96 x 128).
+        visualization_size: size of the frames lerobot-eval writes to its videos.
+        episode_length: step limit at 20 Hz.
+    """
+
+    task: str = "microwave-kettle"
+    fps: int = 20
+    cameras: list[str] = field(default_factory=lambda: ["agentview", "eye_in_hand"])
+    image_height: int = 96
+    image_width: int = 128
+    visualization_size: int = 256
+    fast_render: bool = True
+    episode_length: int = 400
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        from ..sim.fr3_kitchen import check_task
+
+        check_task(self.task)
+        if not self.cameras:
+            raise ValueError("env.cameras must name at least one camera")
+        h, w = self.image_height, self.image_width
+        self.features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))}
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(21,))
+        for cam in self.cameras:
+            self.features[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 3))
+            self.features_map[f"pixels/{cam}"] = f"observation.images.{cam}"
+            self.features[f"images.{cam}_depth"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 1))
+            self.features_map[f"images.{cam}_depth"] = f"observation.images.{cam}_depth"
+            self.features[f"camera_pose.{cam}"] = PolicyFeature(type=FeatureType.STATE, shape=(4, 4))
+            self.features_map[f"camera_pose.{cam}"] = f"observation.camera_pose.{cam}"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "cameras": tuple(self.cameras),
+            "image_height": self.image_height,
+            "image_width": self.image_width,
+            "visualization_size": self.visualization_size,
+            "fast_render": self.fast_render,
+            "max_episode_steps": self.episode_length,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        from .fr3_kitchen_rgbd import create_fr3_kitchen_envs
+
+        return create_fr3_kitchen_envs(self.task, n_envs, self.gym_kwargs, use_async_envs=use_async_envs)

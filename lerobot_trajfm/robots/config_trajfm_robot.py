@@ -34,6 +34,13 @@ class TrajFMRobotConfig(RobotConfig):
             episode deviation from the recorded actions) here when the episode ends.
         log_every: log the per-step deviation every N steps (0: only the episode summary).
 
+    Sim backend (franka_fr3 only; the FR3 in the Franka Kitchen, MuJoCo, closed loop):
+        sim_task: the two-phase task ("microwave-kettle").
+        sim_seed: seed of the first episode (the next episode, if any, takes seed + 1).
+        sim_episode_steps: step limit of an episode at 20 Hz.
+        sim_image_height, sim_image_width: camera image size.
+        stop_at_end / report_path apply as for replay (per-episode S1 / overall success).
+
     Safety (every backend):
         action_low, action_high: per-axis limits of the 7-d action (default: the robot's).
         limit_mode: "clip" (clip to the limits and log a warning) or "refuse" (raise, send
@@ -51,6 +58,11 @@ class TrajFMRobotConfig(RobotConfig):
     action_low: list[float] | None = None
     action_high: list[float] | None = None
     limit_mode: str = "clip"
+    sim_task: str = "microwave-kettle"
+    sim_seed: int = 0
+    sim_episode_steps: int = 400
+    sim_image_height: int = 96
+    sim_image_width: int = 128
 
     def __post_init__(self):
         super().__post_init__()

@@ -1,6 +1,7 @@
 """Backends of the TrajFM robots: what produces observations and executes actions.
 
-``--robot.backend=<name>`` picks one from :data:`BACKENDS`. Only ``replay`` exists so far;
+``--robot.backend=<name>`` picks one from :data:`BACKENDS`: ``replay`` (a recorded episode) and
+``sim`` (the FR3 in MuJoCo's Franka Kitchen, closed loop);
 a hardware backend implements :class:`RobotBackend` and is added here.
 """
 
@@ -15,7 +16,13 @@ def _replay():
     return ReplayBackend
 
 
-BACKENDS = {"replay": _replay}
+def _sim():
+    from .sim import SimBackend
+
+    return SimBackend
+
+
+BACKENDS = {"replay": _replay, "sim": _sim}
 
 
 def make_backend(name: str, embodiment, config) -> RobotBackend:
