@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..geometry.poses import delta_action, invert, make_pose, rotation_z
+from ..robots.embodiments import FRANKA_FR3
 from .fr3_kitchen import KETTLE_GOAL, FR3KitchenSim
 
 LINEAR_SPEED = 0.014  # mean m / step of a free-space segment (0.28 m/s)
@@ -162,7 +163,8 @@ class MicrowaveKettleExpert:
                 self._hold(1, 0.0)
         pose, gripper = self.queue.popleft()
         action = np.concatenate([delta_action(sim.commanded_pose, pose), [gripper]])
-        return action.astype(np.float32)
+        # within the robot's per-axis limits (a blocked arm's command lags behind the plan)
+        return np.clip(action, FRANKA_FR3.action_low, FRANKA_FR3.action_high).astype(np.float32)
 
 
 def run_expert(sim: FR3KitchenSim, seed: int, *, on_step=None) -> dict:
