@@ -54,9 +54,11 @@ def integrate(
     dt = (t_end - t_start) / num_steps
     x = x0
     trajectory = [x0]
+    # All step start times at once (the same values as t_start + n * dt per step), one per sample.
+    times = torch.tensor([t_start + n * dt for n in range(num_steps)], device=x0.device, dtype=x0.dtype)
+    times = times[:, None].expand(num_steps, x0.shape[0])
     for n in range(num_steps):
-        t = torch.full(x0.shape[:1], t_start + n * dt, device=x0.device, dtype=x0.dtype)
-        x = step(velocity_fn, x, t, dt)
+        x = step(velocity_fn, x, times[n], dt)
         if return_trajectory:
             trajectory.append(x)
     return torch.stack(trajectory) if return_trajectory else x

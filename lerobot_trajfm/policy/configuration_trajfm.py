@@ -89,6 +89,12 @@ class TrajFMConfig(PreTrainedConfig):
         ddpm_num_train_timesteps (100), ddpm_beta_schedule ("squaredcos_cap_v2"),
         ddpm_prediction_type ("sample"), ddpm_clip_sample (True), ddpm_clip_sample_range (1).
 
+    Speed:
+        compile: compile the velocity UNet and the observation encoder with ``torch.compile``
+            (static shapes; the trajfm objective's batched calls have a few fixed sizes, each
+            compiled once) for training and inference. Off by default: on this project's 2-core
+            CPU compiling costs minutes and barely pays (docs/benchmarks.md); meant for GPUs.
+
     Hub:
         push_to_hub: push the final checkpoint at the end of lerobot-train (needs repo_id);
             off by default, unlike LeRobot's base config.
@@ -171,6 +177,8 @@ class TrajFMConfig(PreTrainedConfig):
     scheduler_warmup_steps: int = 500
 
     preset: str = "paper"
+
+    compile: bool = False
 
     # LeRobot defaults to pushing at the end of training, which makes a plain
     # `lerobot-train --policy.type=trajfm ...` fail without a repo id (and offline). Pushing

@@ -215,7 +215,17 @@ class TrajFMPolicy(PreTrainedPolicy):
             else None
         )
         self._observation_keys = [OBS_STATE, *self.model.cloud_keys]
+        if config.compile:
+            self._compile_networks()
         self.reset()
+
+    def _compile_networks(self) -> None:
+        """``torch.compile`` the UNet and the encoder of the trained and the EMA model, in
+        place (``nn.Module.compile``), so parameter names and checkpoints are unchanged."""
+        models = [self.model] + ([self.ema.module] if self.ema is not None else [])
+        for model in models:
+            model.velocity_net.compile(dynamic=False)
+            model.encoder.compile(dynamic=False)
 
     @property
     def inference_model(self) -> TrajFMModel:
@@ -240,7 +250,7 @@ class TrajFMPolicy(PreTrainedPolicy):
         loss, terms = self.model.compute_loss(batch)
         return loss, {name: float(value.detach()) for name, value in terms.items()}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """(B, n_action_steps, action_dim) normalized actions.
 
@@ -250,7 +260,7 @@ class TrajFMPolicy(PreTrainedPolicy):
         batch = self._prepare_inputs(batch, training=False)
         return self.inference_model.generate_actions(batch, noise=noise)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """One action (B, action_dim) for the current observation."""
         missing = [key for key in self._observation_keys if key not in batch]
