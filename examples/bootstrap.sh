@@ -28,3 +28,25 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install --quiet -e ".[test,metaworld]"
   echo "$want" > "$stamp"
 fi
+
+# LeRobot decodes dataset videos with torchcodec, which needs FFmpeg's shared libraries. Without
+# them every command that opens a video dataset prints a ~100-line traceback and falls back to
+# PyAV (measured here: torchcodec ~4.5 ms against PyAV ~8-10 ms of CPU per RGB frame). Install
+# the OS's FFmpeg (Debian/Ubuntu, as root) once per venv; elsewhere say what is missing.
+ffmpeg_stamp=.venv/.trajfm-ffmpeg
+if [ ! -f "$ffmpeg_stamp" ]; then
+  if .venv/bin/python -c "import torchcodec" >/dev/null 2>&1; then
+    touch "$ffmpeg_stamp"
+  elif command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    echo "bootstrap: installing FFmpeg's shared libraries for torchcodec (apt-get)"
+    export DEBIAN_FRONTEND=noninteractive
+    { apt-get install -y -q --no-install-recommends ffmpeg >/dev/null 2>&1 \
+      || { apt-get update -q >/dev/null 2>&1 && apt-get install -y -q --no-install-recommends ffmpeg >/dev/null 2>&1; }; } \
+      || echo "bootstrap: apt-get could not install ffmpeg; LeRobot will fall back to PyAV" >&2
+    if .venv/bin/python -c "import torchcodec" >/dev/null 2>&1; then touch "$ffmpeg_stamp"; fi
+  else
+    echo "bootstrap: torchcodec cannot load FFmpeg's shared libraries (install FFmpeg 4-8, e.g." \
+         "'apt-get install ffmpeg'); LeRobot falls back to PyAV and prints a long warning" >&2
+    touch "$ffmpeg_stamp"
+  fi
+fi
