@@ -127,3 +127,25 @@ def test_cached_dataset_never_formats_rows_through_lerobots_path(toy_dataset_roo
     monkeypatch.setenv(column_cache.ENV_MODE, "off")
     _items(toy_dataset_root, indices=[0])
     assert calls == ["get_item", "_query_hf_dataset"]
+
+
+def test_spawned_dataloader_workers_use_the_cache(toy_dataset_root):
+    """lerobot-train starts workers with "spawn": the reader's marker installs the cache there."""
+    import sys
+    from pathlib import Path
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from spawn_probe import assert_column_cache_installed
+
+    meta = LeRobotDataset("local/toy_pointcloud", root=toy_dataset_root).meta
+    ds = LeRobotDataset("local/toy_pointcloud", root=toy_dataset_root, delta_timestamps=_delta_timestamps(meta))
+    ds[0]  # a cache in the parent must not be pickled into the worker
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=4, num_workers=1, multiprocessing_context="spawn", worker_init_fn=assert_column_cache_installed
+    )
+    batch = next(iter(loader))
+    expected = torch.utils.data.default_collate([ds[i] for i in range(4)])
+    assert torch.equal(batch["observation.point_cloud.wrist"], expected["observation.point_cloud.wrist"])
+    assert torch.equal(batch["action"], expected["action"])

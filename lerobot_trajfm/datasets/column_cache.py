@@ -20,7 +20,10 @@ feature), so no other dataset is read differently; ``LEROBOT_TRAJFM_COLUMN_CACHE
 for every dataset, ``=off`` disables it. A dataset whose cacheable columns exceed
 ``LEROBOT_TRAJFM_COLUMN_CACHE_MAX_MB`` (default 4096) is read the LeRobot way. The cache is
 built lazily in the process that reads (each DataLoader worker builds its own; ~11 MB and
-~0.1 s for the main job's 894 frames x 2 x 256 x 6 clouds).
+~0.1 s for the main job's 894 frames x 2 x 256 x 6 clouds) and is never pickled. lerobot-train
+starts its workers with "spawn", which imports nothing of this plugin by itself: every reader
+therefore carries a small marker whose unpickling imports this module and installs the cache in
+the worker too.
 """
 
 from __future__ import annotations
@@ -210,6 +213,29 @@ def _get_item(self, idx) -> dict:
     return item
 
 
+class _InstallInWorker:
+    """Held by every DatasetReader: unpickled in a spawned DataLoader worker, it installs the cache there."""
+
+    def __reduce__(self):
+        return (_install_and_mark, ())
+
+
+def _install_and_mark() -> _InstallInWorker:
+    install()
+    return _InstallInWorker()
+
+
+def _init(self, *args, **kwargs) -> None:
+    _ORIGINAL["__init__"](self, *args, **kwargs)
+    self._trajfm_install_in_worker = _InstallInWorker()
+
+
+def _getstate(self) -> dict:
+    state = self.__dict__.copy()
+    state.pop(_ATTR, None)  # each process builds its own cache
+    return state
+
+
 def install() -> None:
     """Make LeRobot's ``DatasetReader`` use the column cache (idempotent; see module docstring)."""
     from lerobot.datasets import dataset_reader
@@ -217,7 +243,11 @@ def install() -> None:
     cls = dataset_reader.DatasetReader
     if getattr(cls, "_trajfm_column_cache_installed", False):
         return
+    if "__getstate__" in vars(cls):
+        raise RuntimeError("lerobot's DatasetReader defines __getstate__; the trajfm column cache needs updating")
     for name, replacement in (
+        ("__init__", _init),
+        ("__getstate__", _getstate),
         ("_query_hf_dataset", _query_hf_dataset),
         ("_get_query_timestamps", _get_query_timestamps),
         ("get_item", _get_item),
@@ -236,4 +266,5 @@ def uninstall() -> None:
         return
     for name, original in _ORIGINAL.items():
         setattr(cls, name, original)
+    del cls.__getstate__  # LeRobot's class has none (checked at install)
     cls._trajfm_column_cache_installed = False
