@@ -32,6 +32,9 @@ CARRY_SPEED = 0.010  # mean m / step with the kettle
 ANGULAR_SPEED = 0.06  # mean rad / step
 DOOR_TARGET = -0.85  # rad: past the kitchen's goal (-0.75)
 KETTLE_HANDLE_HEIGHT = 0.259  # handle centre above the kettle's origin (kettle_site)
+DOOR_PITCH = np.deg2rad(30.0)  # hand pitch below horizontal when grasping the door handle
+KETTLE_PITCH = np.deg2rad(45.0)  # hand pitch from pointing down when grasping the kettle
+KETTLE_LIFT = 0.06  # m above the stove while carrying
 HANDLE_IN_DOOR = np.array([0.475, -0.108, 0.0])  # microhandle_site in the door's frame
 
 
@@ -82,11 +85,14 @@ class MicrowaveKettleExpert:
         handle = door_pose[:3, :3] @ HANDLE_IN_DOOR + hinge
         outward = -door_pose[:3, 1]  # the door's front (its local -y), horizontal
         along = door_pose[:3, 0]  # along the door, horizontal
-        z = -outward  # approach: into the door
+        # approach: into the door, pitched down by DOOR_PITCH (the handle is below the arm's
+        # base: a horizontal hand there needs the shoulder at its limit)
+        z = np.cos(DOOR_PITCH) * -outward + np.sin(DOOR_PITCH) * np.array([0.0, 0.0, -1.0])
         y = along  # fingers close along the door plane, across the vertical handle
         rotations = [np.stack([np.cross(sign * y, z), sign * y, z], axis=1) for sign in (1.0, -1.0)]
-        grasp = make_pose(self._most_reachable(sim, rotations, [handle + 0.13 * outward, handle]), handle)
-        self._go(make_pose(grasp[:3, :3], handle + 0.13 * outward), 0.0)
+        pre = handle - 0.13 * z
+        grasp = make_pose(self._most_reachable(sim, rotations, [pre, handle]), handle)
+        self._go(make_pose(grasp[:3, :3], pre), 0.0)
         self._go(grasp, 0.0, APPROACH_SPEED)
         self._hold(8, 1.0)
         angle0 = sim.microwave_angle()
@@ -96,8 +102,7 @@ class MicrowaveKettleExpert:
             self._add([make_pose(turn @ grasp[:3, :3], hinge + turn @ (handle - hinge))], 1.0)
         self._hold(6, 0.0)
         pulled = self._last
-        out = rotation_z(DOOR_TARGET - angle0) @ outward
-        backed = make_pose(pulled[:3, :3], pulled[:3, 3] + 0.15 * out)
+        backed = make_pose(pulled[:3, :3], pulled[:3, 3] - 0.15 * pulled[:3, 2])  # back along the approach
         self._go(backed, 0.0, APPROACH_SPEED)
         # up and clear of the open door, the hand turning to point down, before the kettle
         down = np.stack([np.cross([0.0, 1.0, 0.0], [0.0, 0.0, -1.0]), [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], axis=1)
@@ -109,40 +114,60 @@ class MicrowaveKettleExpert:
         kettle = sim.kettle_pose()
         k_rot = base_inv[:3, :3] @ Rotation.from_quat([kettle[4], kettle[5], kettle[6], kettle[3]]).as_matrix()
         handle = (base_inv @ np.append(kettle[:3], 1.0))[:3] + k_rot @ [0.0, 0.0, KETTLE_HANDLE_HEIGHT]
-        z = np.array([0.0, 0.0, -1.0])
-        y = k_rot[:, 1] * np.array([1.0, 1.0, 0.0])
-        y /= np.linalg.norm(y)
         goal_handle = (base_inv @ np.append(KETTLE_GOAL[:3], 1.0))[:3] + [0.0, 0.0, KETTLE_HANDLE_HEIGHT + 0.005]
-        lift = np.array([0.0, 0.0, 0.08])
-        # The kettle keeps its yaw (the kitchen's 7-d test allows the randomised yaw); of the two
+        # The handle is a horizontal bar along the kettle's x. The hand approaches it in the
+        # plane across the bar, pitched by KETTLE_PITCH from pointing down so that the wrist
+        # comes from the robot's side: over the back burner, a hand pointing straight down puts
+        # the wrist (link 6) into the knob panel and the range hood above the burner.
+        bar = k_rot[:, 0] * np.array([1.0, 1.0, 0.0])
+        bar /= np.linalg.norm(bar)
+        away = np.cross([0.0, 0.0, 1.0], bar)  # horizontal, across the bar
+        if away @ (handle * np.array([1.0, 1.0, 0.0])) < 0:  # pointing away from the robot
+            away = -away
+        z = np.cos(KETTLE_PITCH) * np.array([0.0, 0.0, -1.0]) + np.sin(KETTLE_PITCH) * away
+        y = np.cross(z, bar)  # fingers close across the bar
+        lift = np.array([0.0, 0.0, KETTLE_LIFT])
+        # In transport the hand turns about the vertical by the kettle's yaw error, so that the
+        # kettle arrives with the goal's orientation (the kitchen's 7-d test counts the
+        # quaternion: a kettle kept at a randomised yaw of 0.5 rad fails it). Of the two
         # symmetric grasps, take the one that is reachable with most joint margin at the grasp
         # and above the burner.
+        goal_rot = base_inv[:3, :3] @ Rotation.from_quat([*KETTLE_GOAL[4:], KETTLE_GOAL[3]]).as_matrix()
+        turn = np.arctan2(goal_rot[1, 0], goal_rot[0, 0]) - np.arctan2(k_rot[1, 0], k_rot[0, 0])
+        turn = rotation_z((turn + np.pi) % (2 * np.pi) - np.pi)
         rotations = [np.stack([np.cross(sign * y, z), sign * y, z], axis=1) for sign in (1.0, -1.0)]
-        grasp_rot = self._most_reachable(sim, rotations, [handle + [0.0, 0.0, 0.12], handle, goal_handle + lift])
+        pre = handle - 0.12 * z
+        grasp_rot = self._most_reachable(sim, rotations, [pre, handle, goal_handle + lift], turn)
+        place_rot = turn @ grasp_rot
         grasp = make_pose(grasp_rot, handle)
-        self._go(make_pose(grasp_rot, handle + np.array([0.0, 0.0, 0.12])), 0.0)
+        self._go(make_pose(grasp_rot, pre), 0.0)
         self._go(grasp, 0.0, APPROACH_SPEED)
         self._hold(8, 1.0)
         self._go(make_pose(grasp_rot, handle + lift), 1.0, APPROACH_SPEED)
-        self._go(make_pose(grasp_rot, goal_handle + lift), 1.0, CARRY_SPEED)
-        self._go(make_pose(grasp_rot, goal_handle), 1.0, APPROACH_SPEED)
+        self._go(make_pose(place_rot, goal_handle + lift), 1.0, CARRY_SPEED)
+        self._go(make_pose(place_rot, goal_handle), 1.0, APPROACH_SPEED)
         self._hold(8, 0.0)
-        self._go(make_pose(grasp_rot, goal_handle + np.array([0.0, 0.0, 0.10])), 0.0, APPROACH_SPEED)
+        self._go(make_pose(place_rot, goal_handle - 0.10 * place_rot[:, 2]), 0.0, APPROACH_SPEED)
 
     @staticmethod
-    def _most_reachable(sim: FR3KitchenSim, rotations: list[np.ndarray], positions: list[np.ndarray]) -> np.ndarray:
+    def _most_reachable(sim: FR3KitchenSim, rotations: list[np.ndarray], positions: list[np.ndarray],
+                        last_turn: np.ndarray | None = None) -> np.ndarray:
         """The hand orientation whose IK solutions (from the arm's present joints, through the
         given positions in turn) keep the largest margin to the FR3's joint limits (the two
         symmetric grasps differ by a half turn of the wrist, which decides whether joint 7
-        runs into its limit) and reach the positions."""
+        runs into its limit), reach the positions and do not run the arm into the kitchen
+        (the other grasp can put the wrist into the range hood above the back burner)."""
         lower, upper = sim.ik.model.jnt_range[:7, 0], sim.ik.model.jnt_range[:7, 1]
         best, best_score = rotations[0], -np.inf
         for rotation in rotations:
             score = np.inf
             poses = [make_pose(rotation, p) for p in positions]
+            if last_turn is not None:  # the last position is reached with the hand turned
+                poses[-1] = make_pose(last_turn @ rotation, positions[-1])
             for q, pose in zip(sim.ik.solve_path(poses, iterations=60), poses, strict=True):
                 error = np.linalg.norm(sim.ik.tcp_pose_of(q)[:3, 3] - pose[:3, 3])
-                score = min(score, float(np.min(np.minimum(q - lower, upper - q))) - 10.0 * error)
+                margin = float(np.min(np.minimum(q - lower, upper - q)))
+                score = min(score, margin - 10.0 * error - 1.0 * sim.arm_collisions(q))
             if score > best_score:
                 best, best_score = rotation, score
         return best

@@ -41,6 +41,7 @@ from .scene import (
     FINGER_JOINTS,
     FINGER_OPEN,
     KITCHEN_CAMERAS,
+    ROBOT_BODIES,
     SERVO_KP,
     SERVO_KV,
     TCP_SITE,
@@ -255,6 +256,25 @@ class FR3KitchenSim:
             if pair & self._finger_geoms and pair & self._kettle_geoms:
                 return True
         return False
+
+    def arm_collisions(self, q_arm: np.ndarray) -> int:
+        """How many contacts the arm (links and hand) would have with the kitchen (the kettle
+        left out) at joint positions ``q_arm`` (kitchen convention), the rest of the scene as it
+        is now: a what-if on a scratch copy of the state, for planning."""
+        m = self.model
+        if getattr(self, "_scratch", None) is None:
+            self._scratch = mujoco.MjData(m)
+            robot = {m.body(b).id for b in ROBOT_BODIES}
+            self._robot_geom = np.array([m.geom_bodyid[g] in robot for g in range(m.ngeom)])
+            kettle = {self._kettle_body, self._kettle_body + 1}
+            self._env_geom = np.array([not self._robot_geom[g] and m.geom_bodyid[g] not in kettle for g in range(m.ngeom)])
+        scratch = self._scratch
+        scratch.qpos[:] = self.data.qpos
+        scratch.qpos[self._arm_qpos] = q_arm
+        mujoco.mj_fwdPosition(m, scratch)
+        g1, g2 = scratch.contact.geom1[: scratch.ncon], scratch.contact.geom2[: scratch.ncon]
+        hits = (self._robot_geom[g1] & self._env_geom[g2]) | (self._robot_geom[g2] & self._env_geom[g1])
+        return int(np.count_nonzero(hits))
 
     def phase_success(self) -> dict:
         """Scene-state tests of both phases (now, not latched)."""

@@ -65,6 +65,13 @@ FR3_VELOCITY_LIMITS = np.array([2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
 # z 1.57 and 0.7854 against Franka's; found by fitting the model's TCP to the Franka kinematics).
 KITCHEN_JOINT_OFFSET = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.57, 0.7854])
 FINGER_OPEN = 0.04  # each finger's travel (m): 8 cm between the fingers fully open
+# Franka Hand grasp: the kitchen's finger servos (kp 500, no damping) squeeze a 6.4 cm handle
+# with ~16 N per finger, and the point contacts of the pads creep, so the 0.9 kg kettle slides
+# out of the hand in transport. Stiffer, damped finger servos whose force is capped at 35 N per
+# finger (70 N in all: the Franka Hand's continuous grasping force), elliptic friction cones
+# and impratio 10 (MuJoCo's advice against slip in grasps) hold it.
+FINGER_KP, FINGER_KV, FINGER_FORCE = 1500.0, 15.0, 35.0
+CONTACT_IMPRATIO = 10.0
 
 # Joint position servo (per joint: kp N m/rad, kv N m s/rad): stiff enough to follow a 20 Hz
 # command with ~1 control step of lag under gravity compensation; forces stay within the
@@ -72,10 +79,16 @@ FINGER_OPEN = 0.04  # each finger's travel (m): 8 cm between the fingers fully o
 SERVO_KP = np.array([4500.0, 4500.0, 3500.0, 3500.0, 1500.0, 1000.0, 600.0])
 SERVO_KV = np.array([300.0, 300.0, 200.0, 200.0, 60.0, 40.0, 20.0])
 JOINT_DAMPING = 1.0
+# Reflected rotor inertia (kg m^2) of the FR3's joints, the values of MuJoCo Menagerie's
+# system-identified ``franka_fr3/fr3.xml`` (0.195 on joints 1-4, 0.074 on 5-7). The kitchen's
+# Panda has none; without it the stiff servos chatter (bang-bang at the torque limit) in the
+# nearly massless null-space mode of joints 1 and 3 when joint 2 is near 0 (the hand above
+# the kettle, close to the base).
+FR3_ARMATURE = np.array([0.195, 0.195, 0.195, 0.195, 0.074, 0.074, 0.074])
 # The arm's mount (world frame, m): the kitchen's Panda stands at (0, 0, 1.8); the FR3 is moved
 # towards the counter so that the microwave door's arc and the top-left burner are inside its
 # reach with the hand pointing down (at the kitchen's mount both are at the edge of the reach).
-ROBOT_MOUNT = (-0.22, 0.10, 1.8)
+ROBOT_MOUNT = (-0.22, 0.0, 1.8)
 
 
 # The two RGB-D cameras (mounts as in :class:`CameraMount`: a static camera in the base frame,
@@ -162,6 +175,7 @@ def build_spec(cameras: tuple[CameraMount, ...] = KITCHEN_CAMERAS, *, fast_rende
         joint = spec.joint(name)
         joint.range = [lower[i], upper[i]]
         joint.damping = [JOINT_DAMPING, 0.0, 0.0]
+        joint.armature = FR3_ARMATURE[i]
         act = spec.actuator(ARM_ACTUATORS[i])
         act.ctrlrange = [lower[i], upper[i]]
         gain = np.zeros(10)
@@ -169,6 +183,25 @@ def build_spec(cameras: tuple[CameraMount, ...] = KITCHEN_CAMERAS, *, fast_rende
         bias = np.zeros(10)
         bias[1], bias[2] = -SERVO_KP[i], -SERVO_KV[i]
         act.gainprm, act.biasprm = gain, bias
+    for name in FINGER_ACTUATORS:
+        act = spec.actuator(name)
+        gain = np.zeros(10)
+        gain[0] = FINGER_KP
+        bias = np.zeros(10)
+        bias[1], bias[2] = -FINGER_KP, -FINGER_KV
+        act.gainprm, act.biasprm = gain, bias
+        act.forcerange = [-FINGER_FORCE, FINGER_FORCE]
+    # The Franka Hand's fingers are coupled mechanically (one motor, symmetric travel); the
+    # kitchen model drives them independently, so a load across the fingers (the kettle's
+    # weight in a pitched grasp) pushes both to one side until one finger sits at its stop.
+    couple = spec.add_equality()
+    couple.type = mujoco.mjtEq.mjEQ_JOINT
+    couple.objtype = mujoco.mjtObj.mjOBJ_JOINT
+    couple.name1, couple.name2 = FINGER_JOINTS
+    couple.data = np.array([0.0, 1.0, 0.0, 0.0, 0.0] + [0.0] * 6)  # q1 = q2
+    couple.solref = [0.005, 1.0]
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = CONTACT_IMPRATIO
     for name in ROBOT_BODIES:
         spec.body(name).gravcomp = 1.0
     spec.body(BASE_BODY).parent.pos = ROBOT_MOUNT
