@@ -46,8 +46,11 @@ def ddpm_loss(
     scheduler,
     *,
     valid: Tensor | None = None,
+    reduction: str = "mean",
 ) -> Tensor:
-    """Denoising loss: corrupt x1 to step k, regress the clean sample (or the noise)."""
+    """Denoising loss: corrupt x1 to step k, regress the clean sample (or the noise).
+
+    ``reduction`` as :func:`~lerobot_trajfm.core.objectives.masked_mse` ("none": (B,))."""
     noisy = scheduler.add_noise(x1, noise, timesteps)
     prediction = denoiser(noisy, timesteps)
     prediction_type = scheduler.config.prediction_type
@@ -57,7 +60,7 @@ def ddpm_loss(
         target = noise
     else:
         raise ValueError(f"Unsupported prediction_type {prediction_type!r}")
-    return masked_mse(prediction, target, valid)
+    return masked_mse(prediction, target, valid, reduction)
 
 
 def ddim_sample(denoiser: DenoiserFn, noise: Tensor, scheduler, *, num_inference_steps: int) -> Tensor:

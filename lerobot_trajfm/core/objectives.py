@@ -10,13 +10,17 @@ Each objective is a *coroutine* (a generator function). It builds the points at 
 needs the velocity field, ``yield``s them as a query ``(x, t)`` and receives
 ``v_theta(x, t)`` back; when it has what it needs it ``return``s its scalar loss. Queries
 have a leading "copies" axis: ``x`` is ``(M, b, H, D)`` and ``t`` is ``(M, b)``: M copies of
-the first ``b`` samples of the batch (an objective may work on a prefix of the batch).
+the first ``b`` samples of the batch (an objective may work on a prefix of the batch). A query
+may add a third element, one bool per copy, False for copies that are fixed targets
+(stop-gradient): those are evaluated without autograd (``torch.no_grad``), which gives the same
+values without storing activations or back-propagating through their rows.
 
 This keeps every equation readable as a few lines of math and still lets
 :func:`evaluate_objectives` run all terms in lockstep: queries issued in the same round
 are flattened and concatenated into one network call, together with the batch row each
-query row belongs to, so the whole paper objective costs 5 batched calls (12B, 4B, 4B, 4B
-and 1B samples at the paper's settings) instead of about 25 sequential ones, and the
+query row belongs to, so the whole paper objective costs 5 rounds of batched calls (12B, 4B, 4B, 4B and 1B
+samples at the paper's settings; the first round is one call with gradient for 11B and one
+without for L_CFM's B stop-gradient targets) instead of about 25 sequential ones, and the
 observation is encoded once. Gradients flow through every query, including all steps of
 the rollouts.
 
@@ -32,8 +36,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-# A velocity query is (x of shape (M, b, H, D), t of shape (M, b)).
-Query = tuple[Tensor, Tensor]
+# A velocity query is (x of shape (M, b, H, D), t of shape (M, b)), optionally with a third
+# element: M bools, False for copies that are stop-gradient targets.
+Query = tuple[Tensor, Tensor] | tuple[Tensor, Tensor, tuple[bool, ...]]
 Objective = Generator[Query, Tensor, Tensor]
 # velocity_fn(x (N, H, D), t (N,), row (N,)) -> v (N, H, D); row[i] is the batch sample (the
 # observation) that query row i belongs to.
@@ -49,12 +54,27 @@ def interpolate(x0: Tensor, x1: Tensor, t: Tensor) -> Tensor:
     return (1.0 - t) * x0 + t * x1
 
 
-def masked_mse(prediction: Tensor, target: Tensor, valid: Tensor | None = None) -> Tensor:
+REDUCTIONS = ("mean", "none")
+
+
+def masked_mse(prediction: Tensor, target: Tensor, valid: Tensor | None = None, reduction: str = "mean") -> Tensor:
     """Mean of squared errors over the action dimension and all valid action steps.
 
     ``prediction`` and ``target`` are ``(..., B, H, D)``; ``valid`` is ``(B, H)`` or None.
+    ``reduction="mean"``: one scalar, averaged over every valid element of the batch.
+    ``reduction="none"``: ``(B,)``, sample b's own mean over its valid steps (and the leading
+    copy axes); a sample with no valid step gets 0. The mean of these per-sample values is
+    the scalar whenever every sample has the same number of valid steps (always without padding).
     """
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
     err = (prediction - target).pow(2).mean(dim=-1)  # (..., B, H)
+    if reduction == "none":
+        per_sample = err.movedim(-2, 0).reshape(err.shape[-2], -1, err.shape[-1])  # (B, copies, H)
+        if valid is None:
+            return per_sample.mean(dim=(1, 2))
+        weight = valid.to(err.dtype)[:, None, :].expand_as(per_sample)
+        return (per_sample * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp_min(1.0)
     if valid is None:
         return err.mean()
     weight = valid.to(err.dtype).expand_as(err)
@@ -113,6 +133,7 @@ def consistency_fm_loss(
     alpha: float = 0.8,
     stop_gradient_target: bool = True,
     valid: Tensor | None = None,
+    reduction: str = "mean",
 ) -> Objective:
     """L_CFM, eqs. (4)-(5): Consistency Flow Matching with K segments.
 
@@ -125,7 +146,7 @@ def consistency_fm_loss(
     r = (t + delta).clamp(max=1.0)
     tau = segment_end(t, num_segments)
     xt, xr = interpolate(x0, x1, t), interpolate(x0, x1, r)
-    v = yield torch.stack([xt, xr]), torch.stack([t, r])
+    v = yield torch.stack([xt, xr]), torch.stack([t, r]), (True, not stop_gradient_target)
     vt, vr = v[0], v[1]
     if stop_gradient_target:
         vr = vr.detach()
@@ -133,14 +154,16 @@ def consistency_fm_loss(
     fr = xr + (tau - r)[:, None, None] * vr
     at_boundary = (r >= 1.0)[:, None, None]
     fr = torch.where(at_boundary, interpolate(x0, x1, tau), fr)
-    return masked_mse(ft, fr, valid) + alpha * masked_mse(vt, vr, valid)
+    return masked_mse(ft, fr, valid, reduction) + alpha * masked_mse(vt, vr, valid, reduction)
 
 
-def rectified_flow_loss(x0: Tensor, x1: Tensor, t: Tensor, *, valid: Tensor | None = None) -> Objective:
+def rectified_flow_loss(
+    x0: Tensor, x1: Tensor, t: Tensor, *, valid: Tensor | None = None, reduction: str = "mean"
+) -> Objective:
     """L_rect, eq. (7): regress v_theta(x_t, t) onto the constant target u* = x1 - x0 (eq. 6)."""
     xt = interpolate(x0, x1, t)
     v = yield xt[None], t[None]
-    return masked_mse(v[0], x1 - x0, valid)
+    return masked_mse(v[0], x1 - x0, valid, reduction)
 
 
 def multistep_consistency_loss(
@@ -151,6 +174,7 @@ def multistep_consistency_loss(
     *,
     num_steps: int = 4,
     valid: Tensor | None = None,
+    reduction: str = "mean",
 ) -> Objective:
     """L_multistep, eqs. (8)-(10): S Euler steps from x_{t0} must reproduce (t1 - t0)(x1 - x0).
 
@@ -164,21 +188,23 @@ def multistep_consistency_loss(
         v = yield x, t0 + s * h
         x = x + h[..., None, None] * v
     target = (t1 - t0)[..., None, None] * (x1 - x0)[None]
-    return masked_mse(x - x_start, target, valid)
+    return masked_mse(x - x_start, target, valid, reduction)
 
 
-def velocity_smoothness_loss(x0: Tensor, x1: Tensor, t: Tensor, *, valid: Tensor | None = None) -> Objective:
+def velocity_smoothness_loss(
+    x0: Tensor, x1: Tensor, t: Tensor, *, valid: Tensor | None = None, reduction: str = "mean"
+) -> Objective:
     """L_vel, eq. (11): mean squared difference of consecutive velocities at S sorted times.
 
     ``t`` is (S, B), sorted along S; all points lie on the same path (x0, x1) per sample.
     """
     x = interpolate(x0[None], x1[None], t)  # (S, B, H, D)
     v = yield x, t
-    return masked_mse(v[1:], v[:-1], valid)
+    return masked_mse(v[1:], v[:-1], valid, reduction)
 
 
 def action_endpoint_loss(
-    x0: Tensor, x1: Tensor, *, num_steps: int = 5, valid: Tensor | None = None
+    x0: Tensor, x1: Tensor, *, num_steps: int = 5, valid: Tensor | None = None, reduction: str = "mean"
 ) -> Objective:
     """L_action (section V-E): an S_act-step Euler rollout from x0 to t = 1 must land on x1."""
     h = 1.0 / num_steps
@@ -187,18 +213,30 @@ def action_endpoint_loss(
         t = torch.full(x0.shape[:1], s * h, device=x0.device, dtype=x0.dtype)
         v = yield x[None], t[None]
         x = x + h * v[0]
-    return masked_mse(x, x1, valid)
+    return masked_mse(x, x1, valid, reduction)
 
 
-def total_loss(terms: dict[str, Tensor], weights: dict[str, float]) -> Tensor:
+def total_loss(terms: dict[str, Tensor], weights: dict[str, float], *, batch_size: int | None = None) -> Tensor:
     """Eq. (12): L = L_CFM + lambda_r L_rect + lambda_c L_multistep + lambda_v L_vel + lambda_a L_action.
 
     ``weights`` maps a term's name to its lambda (L_CFM's weight is 1). Terms absent from
     ``terms`` (removed because their lambda is 0) contribute nothing.
+
+    Scalar terms give the scalar loss. Per-sample terms (``reduction="none"``, shape (b,))
+    give the per-sample loss (B,) with ``B = batch_size``. A term computed on the first
+    b < B samples only (``aux_batch_fraction`` < 1) contributes ``(B / b) * lambda * term``
+    to each of those b rows and 0 to the other rows: the inverse of the chance that a row of
+    a shuffled batch is in the subset. So the mean of the per-sample losses equals the
+    scalar loss, and a sample-weighted mean stays an unbiased estimate of the weighted loss.
     """
     loss = None
     for name, value in terms.items():
         contribution = weights.get(name, 1.0) * value
+        if value.ndim == 1 and batch_size is not None and value.shape[0] != batch_size:
+            if value.shape[0] > batch_size:
+                raise ValueError(f"term {name!r} has {value.shape[0]} rows for a batch of {batch_size}")
+            scale = batch_size / value.shape[0]
+            contribution = torch.nn.functional.pad(scale * contribution, (0, batch_size - value.shape[0]))
         loss = contribution if loss is None else loss + contribution
     if loss is None:
         raise ValueError("total_loss needs at least one term")
@@ -209,11 +247,12 @@ def total_loss(terms: dict[str, Tensor], weights: dict[str, float]) -> Tensor:
 # Running objectives
 # --------------------------------------------------------------------------------------
 def evaluate_objectives(objectives: dict[str, Objective], velocity_fn: VelocityFn) -> dict[str, Tensor]:
-    """Run several objectives in lockstep, one ``velocity_fn`` call per round.
+    """Run several objectives in lockstep: per round, one ``velocity_fn`` call for all rows that
+    need gradients and one under ``torch.no_grad`` for stop-gradient targets (if any).
 
     Every pending query ``(x (M, b, H, D), t (M, b))`` is flattened to ``M * b`` rows; the
-    rows of all queries are concatenated and ``velocity_fn(x, t, row)`` is called once with
-    ``row`` giving each row's batch sample.
+    rows of all queries are concatenated and ``velocity_fn(x, t, row)`` is called with ``row``
+    giving each row's batch sample.
     """
     results: dict[str, Tensor] = {}
     pending: dict[str, Query] = {}
@@ -221,16 +260,33 @@ def evaluate_objectives(objectives: dict[str, Objective], velocity_fn: VelocityF
         _advance(name, objective, None, pending, results)
     while pending:
         names = list(pending)
-        xs, ts, rows = [], [], []
+        parts: dict[bool, list] = {True: [], False: []}  # needs grad -> [(name, copy, x, t)]
         for name in names:
-            x, t = pending[name]
-            copies, batch = t.shape
-            xs.append(x.reshape(copies * batch, *x.shape[2:]))
-            ts.append(t.reshape(-1))
-            rows.append(torch.arange(batch, device=t.device).repeat(copies))
-        v = velocity_fn(torch.cat(xs), torch.cat(ts), torch.cat(rows))
-        for name, x, v_part in zip(names, xs, v.split([len(x) for x in xs]), strict=True):
-            _advance(name, objectives[name], v_part.view_as(pending[name][0]), pending, results)
+            x, t, *flags = pending[name]
+            grads = tuple(flags[0]) if flags else (True,) * t.shape[0]
+            if len(grads) != t.shape[0]:
+                raise ValueError(f"objective {name!r}: {len(grads)} gradient flags for {t.shape[0]} query copies")
+            # consecutive copies with the same flag stay one block (one reshape, no per-copy split)
+            start = 0
+            for end in range(1, len(grads) + 1):
+                if end == len(grads) or grads[end] != grads[start]:
+                    parts[grads[start]].append((name, start, x[start:end], t[start:end]))
+                    start = end
+        answers: dict[str, dict[int, Tensor]] = {name: {} for name in names}
+        for needs_grad, blocks in parts.items():
+            if not blocks:
+                continue
+            xs = [x.reshape(-1, *x.shape[2:]) for _, _, x, _ in blocks]
+            ts = [t.reshape(-1) for _, _, _, t in blocks]
+            rows = [torch.arange(t.shape[1], device=t.device).repeat(t.shape[0]) for _, _, _, t in blocks]
+            with torch.set_grad_enabled(needs_grad and torch.is_grad_enabled()):
+                v = velocity_fn(torch.cat(xs), torch.cat(ts), torch.cat(rows))
+            for (name, start, x, _), v_part in zip(blocks, v.split([len(x) for x in xs]), strict=True):
+                answers[name][start] = v_part.view_as(x)
+        for name in names:
+            pieces = [answers[name][start] for start in sorted(answers[name])]
+            value = pieces[0] if len(pieces) == 1 else torch.cat(pieces)
+            _advance(name, objectives[name], value, pending, results)
     return results
 
 

@@ -14,6 +14,7 @@ import math
 from collections import deque
 from types import SimpleNamespace
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -95,55 +96,73 @@ class TrajFMModel(nn.Module):
         return self.velocity_net(x, t * self.config.time_embed_scale, cond)
 
     # ----- training -----
-    def compute_loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+    def compute_loss(
+        self, batch: dict[str, Tensor], reduction: str = "mean", generator: torch.Generator | None = None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """The training loss and its terms.
+
+        ``reduction="mean"``: the scalar loss of eq. (12) and scalar terms. ``reduction="none"``:
+        the per-sample loss (B,) and per-sample terms ((b,) for the rollout terms when
+        ``aux_batch_fraction`` < 1; see :func:`~lerobot_trajfm.core.objectives.total_loss` for
+        what the other rows get). The random draws do not depend on ``reduction``; they come
+        from ``generator`` (on the batch's device) when given, else from torch's global RNG.
+        """
+        if reduction not in obj.REDUCTIONS:
+            raise ValueError(f"trajfm: reduction must be one of {obj.REDUCTIONS}, got {reduction!r}")
         x1 = batch[ACTION]
         valid = ~batch[ACTION_IS_PAD] if ACTION_IS_PAD in batch else None
         cond = self.encode(batch)  # encoded once; every query below reuses it
-        x0 = torch.randn_like(x1)
+        x0 = torch.randn(x1.shape, generator=generator, device=x1.device, dtype=x1.dtype)
         if self.config.objective == "ddpm":
             steps = torch.randint(
-                0, self.config.ddpm_num_train_timesteps, x1.shape[:1], device=x1.device, dtype=torch.long
-            )
+                0, self.config.ddpm_num_train_timesteps, x1.shape[:1], device=x1.device, dtype=torch.long,
+                generator=generator,
+            )  # fmt: skip
             loss = ddpm_loss(
-                lambda x, k: self.velocity_net(x, k, cond), x1, x0, steps, self.ddpm_scheduler, valid=valid
-            )
+                lambda x, k: self.velocity_net(x, k, cond), x1, x0, steps, self.ddpm_scheduler,
+                valid=valid, reduction=reduction,
+            )  # fmt: skip
             return loss, {"loss_ddpm": loss}
 
-        terms = obj.evaluate_objectives(self._objectives(x0, x1, valid), self._batched_velocity(cond))
-        return obj.total_loss(terms, self.config.loss_weights), terms
+        objectives = self._objectives(x0, x1, valid, reduction, generator)
+        terms = obj.evaluate_objectives(objectives, self._batched_velocity(cond))
+        return obj.total_loss(terms, self.config.loss_weights, batch_size=x1.shape[0]), terms
 
-    def _objectives(self, x0: Tensor, x1: Tensor, valid: Tensor | None) -> dict[str, obj.Objective]:
+    def _objectives(
+        self, x0: Tensor, x1: Tensor, valid: Tensor | None, reduction: str = "mean", generator=None
+    ) -> dict[str, obj.Objective]:
         """The terms of eq. (12) this configuration trains with (a zero lambda removes a term)."""
-        c, batch, device = self.config, x1.shape[0], x1.device
+        c, batch, device, g = self.config, x1.shape[0], x1.device, generator
         terms = {
             "loss_cfm": obj.consistency_fm_loss(
-                x0, x1, obj.sample_cfm_times(batch, c.cfm_eps, device=device),
+                x0, x1, obj.sample_cfm_times(batch, c.cfm_eps, device=device, generator=g),
                 num_segments=c.cfm_segments, delta=c.cfm_delta, alpha=c.cfm_alpha,
-                stop_gradient_target=c.cfm_stop_gradient, valid=valid,
+                stop_gradient_target=c.cfm_stop_gradient, valid=valid, reduction=reduction,
             )
         }  # fmt: skip
         if c.objective != "trajfm":
             return terms
         if c.lambda_rect > 0:
             terms["loss_rect"] = obj.rectified_flow_loss(
-                x0, x1, obj.sample_uniform_times(batch, device=device), valid=valid
+                x0, x1, obj.sample_uniform_times(batch, device=device, generator=g), valid=valid, reduction=reduction
             )
         # The rollout terms cost ~22 network calls per sample; `aux_batch_fraction` < 1 (an
         # explicit, non-paper option) computes them on the first part of the batch only.
         m = max(1, math.ceil(c.aux_batch_fraction * batch))
         x0a, x1a, valida = x0[:m], x1[:m], None if valid is None else valid[:m]
         if c.lambda_multistep > 0:
-            t0, t1 = obj.sample_segment_times(c.multistep_segments, m, device=device)
+            t0, t1 = obj.sample_segment_times(c.multistep_segments, m, device=device, generator=g)
             terms["loss_multistep"] = obj.multistep_consistency_loss(
-                x0a, x1a, t0, t1, num_steps=c.multistep_steps, valid=valida
+                x0a, x1a, t0, t1, num_steps=c.multistep_steps, valid=valida, reduction=reduction
             )
         if c.lambda_vel > 0:
             terms["loss_vel"] = obj.velocity_smoothness_loss(
-                x0a, x1a, obj.sample_smoothness_times(c.vel_points, m, device=device), valid=valida
-            )
+                x0a, x1a, obj.sample_smoothness_times(c.vel_points, m, device=device, generator=g), valid=valida,
+                reduction=reduction,
+            )  # fmt: skip
         if c.lambda_action > 0:
             terms["loss_action"] = obj.action_endpoint_loss(
-                x0a, x1a, num_steps=c.action_rollout_steps, valid=valida
+                x0a, x1a, num_steps=c.action_rollout_steps, valid=valida, reduction=reduction
             )
         return terms
 
@@ -214,6 +233,15 @@ class TrajFMPolicy(PreTrainedPolicy):
             if config.use_ema
             else None
         )
+        # Training randomness (noise x0, flow times, DDPM steps) comes from a generator seeded by
+        # (train_seed, train_step, process rank), not from torch's global RNG: LeRobot's loop
+        # draws from the global RNG between steps (a DataLoader iterator takes a seed when it is
+        # created, i.e. at start and after a resume), so a resumed run would otherwise see other
+        # noise than the uninterrupted one. Both are buffers, saved with the weights: resume
+        # continues the same noise sequence. train_seed is drawn from the global RNG here, so
+        # lerobot-train's --seed fixes it; train_step counts optimizer steps (update()).
+        self.register_buffer("train_seed", torch.randint(0, 2**62, (), dtype=torch.int64))
+        self.register_buffer("train_step", torch.zeros((), dtype=torch.int64))
         self._observation_keys = [OBS_STATE, *self.model.cloud_keys]
         if config.compile:
             self._compile_networks()
@@ -241,14 +269,41 @@ class TrajFMPolicy(PreTrainedPolicy):
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
 
     def update(self):
-        """EMA step; lerobot-train calls this after every optimizer step."""
+        """EMA step and step count; lerobot-train calls this once after every optimizer step, on
+        the unwrapped policy (also under DDP, where every process holds the same weights)."""
         if self.ema is not None:
             self.ema.update_parameters(self.model)
+        self.train_step += 1
 
-    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    def training_generator(self, device: torch.device | str) -> torch.Generator:
+        """The generator of this step's training draws: a function of (train_seed, train_step,
+        process rank) only. Under DDP each process draws its own noise for its own samples."""
+        rank = torch.distributed.get_rank() if torch.distributed.is_available() and torch.distributed.is_initialized() else 0
+        words = np.random.SeedSequence([int(self.train_seed), int(self.train_step), rank]).generate_state(2, np.uint32)
+        seed = (int(words[0]) << 31) ^ int(words[1])  # < 2**63
+        return torch.Generator(device=device).manual_seed(seed)
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
+        """Training loss and its logged terms.
+
+        Args:
+            batch: a training batch (observations with their time axis, ``action``,
+                ``action_is_pad``).
+            reduction: ``"mean"`` (default) returns the scalar loss of eq. (12); ``"none"``
+                returns the per-sample total loss (B,), as LeRobot's sample weighting
+                (``update_policy`` with a sample weighter) asks for. Its mean is the scalar
+                loss when every sample has the same number of valid (non-padded) action steps.
+                With ``aux_batch_fraction`` < 1 the rollout terms, computed on the first
+                b = ceil(fraction * B) rows only, enter those rows scaled by B / b and the
+                other rows not at all (so the means still agree).
+
+        The logged terms are scalars in both cases (for "none", each term's mean over the rows
+        it was computed on).
+        """
         batch = self._prepare_inputs(batch, training=True)
-        loss, terms = self.model.compute_loss(batch)
-        return loss, {name: float(value.detach()) for name, value in terms.items()}
+        generator = self.training_generator(batch[ACTION].device)
+        loss, terms = self.model.compute_loss(batch, reduction=reduction, generator=generator)
+        return loss, {name: float(value.detach().mean()) for name, value in terms.items()}
 
     @torch.inference_mode()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
@@ -324,6 +379,14 @@ class TrajFMPolicy(PreTrainedPolicy):
                 f"Checkpoint {model_file} does not match the trajfm configuration ({first} ...): was it "
                 "trained with other down_dims / camera / state / action settings?"
             ) from None
+        rng_keys = [key for key in missing if key in ("train_seed", "train_step")]
+        if rng_keys:
+            # Written by 0.1.0 (no training-RNG buffers): keep the seed drawn at construction
+            # (fixed by --seed) and count the steps the EMA has seen, if any.
+            missing = [key for key in missing if key not in rng_keys]
+            if "train_step" in rng_keys and model.ema is not None and "ema.n_averaged" not in missing:
+                model.train_step.copy_(model.ema.n_averaged.to(model.train_step.dtype))
+            logging.info("trajfm: %s has no training-RNG state (older checkpoint); starting one", model_file)
         if model.ema is None:
             # use_ema=false on an EMA checkpoint: evaluate the raw trained weights.
             unexpected = [key for key in unexpected if not key.startswith("ema.")]
