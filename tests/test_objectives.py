@@ -139,16 +139,17 @@ def test_consistency_fm_stop_gradient_target():
 
     def field(x, t, row):
         v = theta * x
-        v.retain_grad()
-        seen.append(v)
+        seen.append((x.shape[0], v.requires_grad))
         return v
 
     loss = obj.evaluate_objective(obj.consistency_fm_loss(x0, x1, times(0.1)), field)
     loss.backward()
-    # one call with both branches stacked (rows: t branch, then r branch); only the t branch
-    # receives gradient
-    grad = seen[0].grad
-    assert grad.shape[0] == 2 and grad[0].abs().sum() > 0 and grad[1].abs().sum() == 0
+    # the t branch with autograd, the r branch (a fixed target) in a second call without it
+    assert seen == [(1, True), (1, False)] and theta.grad.abs() > 0
+    # without the stop-gradient both branches share one call with autograd
+    seen.clear()
+    value = obj.evaluate_objective(obj.consistency_fm_loss(x0, x1, times(0.1), stop_gradient_target=False), field)
+    assert seen == [(2, True)] and float(value.detach()) == pytest.approx(float(loss.detach()))
 
 
 def test_segment_end():
@@ -244,9 +245,10 @@ def test_lockstep_batching_matches_separate_runs_and_batches_calls(random_pair):
         }
 
     together = obj.evaluate_objectives(objectives(), field)
-    # 5 rounds: (2 + 1 + 3 + 5 + 1) copies of the batch (B = 6), then multistep (3) + action
-    # (1) three times, then action alone
-    assert calls == [12 * b, 4 * b, 4 * b, 4 * b, b]
+    # 5 rounds: (2 + 1 + 3 + 5 + 1) copies of the batch (B = 6), L_CFM's stop-gradient target
+    # copy in a call of its own without autograd, then multistep (3) + action (1) three times,
+    # then action alone
+    assert calls == [11 * b, b, 4 * b, 4 * b, 4 * b, b]
     calls.clear()
     for name, objective in objectives().items():
         alone = obj.evaluate_objective(objective, field)

@@ -32,8 +32,9 @@ def test_forward_reports_every_term_and_backpropagates():
     assert set(info) == ALL_TERMS and all(np.isfinite(v) for v in info.values())
     weights = config.loss_weights
     assert float(loss.detach()) == pytest.approx(sum(weights[k] * v for k, v in info.items()), rel=1e-5)
-    # 5 batched UNet calls: 12B, 4B, 4B, 4B, B samples (B = 3)
-    assert calls == [36, 12, 12, 12, 3]
+    # 5 rounds of batched UNet calls: 12B (11B with autograd + L_CFM's B stop-gradient targets
+    # without), 4B, 4B, 4B, B samples (B = 3)
+    assert calls == [33, 3, 12, 12, 12, 3]
     loss.backward()
     for name in ("encoder", "velocity_net"):
         grads = [p.grad for p in getattr(policy.model, name).parameters()]
@@ -43,10 +44,10 @@ def test_forward_reports_every_term_and_backpropagates():
 @pytest.mark.parametrize(
     "zeroed, removed, samples",
     [
-        ("lambda_multistep", "loss_multistep", [27, 3, 3, 3, 3]),
-        ("lambda_vel", "loss_vel", [21, 12, 12, 12, 3]),
-        ("lambda_action", "loss_action", [33, 9, 9, 9]),
-        ("lambda_rect", "loss_rect", [33, 12, 12, 12, 3]),
+        ("lambda_multistep", "loss_multistep", [24, 3, 3, 3, 3, 3]),
+        ("lambda_vel", "loss_vel", [18, 3, 12, 12, 12, 3]),
+        ("lambda_action", "loss_action", [30, 3, 9, 9, 9]),
+        ("lambda_rect", "loss_rect", [30, 3, 12, 12, 12, 3]),
     ],
 )
 def test_zero_lambda_removes_the_term(zeroed, removed, samples):
@@ -64,8 +65,9 @@ def test_aux_batch_fraction_runs_rollout_terms_on_part_of_the_batch():
     calls = count_unet_samples(policy)
     _, info = policy.forward(random_batch(config, batch=4))
     assert set(info) == ALL_TERMS
-    # CFM 2x4 + rect 4 on the whole batch; multistep 3x2 + vel 5x2 + action 2 on half of it
-    assert calls == [8 + 4 + 6 + 10 + 2, 8, 8, 8, 2]
+    # CFM 2x4 (its 4 targets in a call without autograd) + rect 4 on the whole batch;
+    # multistep 3x2 + vel 5x2 + action 2 on half of it
+    assert calls == [4 + 4 + 6 + 10 + 2, 4, 8, 8, 8, 2]
 
 
 @pytest.mark.parametrize("objective, term", [("consistency_fm", "loss_cfm"), ("ddpm", "loss_ddpm")])
