@@ -1,7 +1,12 @@
 """The main job: record MetaWorld demos, build point clouds, train trajfm, evaluate, report.
 
-    lerobot-trajfm-main-job                      # drawer-open-v3, CPU-sized, ~30 min on 2 cores
+    lerobot-trajfm-main-job                      # drawer-open-v3, CPU-sized, ~20 min on 2 cores
+    lerobot-trajfm-main-job --task=microwave-kettle   # the two-phase Franka FR3 kitchen task
     lerobot-trajfm-main-job --train_steps=3000 --preset=paper --device=cuda   # on a GPU
+
+``--task`` is a MetaWorld v3 task (demos and evaluation on ``metaworld_rgbd``) or the FR3
+kitchen's two-phase ``microwave-kettle`` (``lerobot-trajfm-record-fr3-kitchen`` and
+``fr3_kitchen_rgbd``, with first-phase (S1) and overall success reported).
 
 Stages (each one a real LeRobot-style command, printed before it runs):
 
@@ -55,7 +60,10 @@ class MainJobConfig:
     aux_batch_fraction: float = 0.25  # explicit CPU speed option; 1.0 is the paper
     warmup_steps: int = 50  # LR warm-up (DP3's 500 would outlast a short CPU run)
     num_inference_steps: int | None = None  # None: the paper's 30 RK4 steps
-    num_workers: int = 1
+    # Loading is cheap with the column cache (lerobot_trajfm/datasets/column_cache.py), so it runs
+    # in the training process and every core goes to the update (docs/benchmarks.md).
+    num_workers: int = 0
+    train_threads: int | None = None  # OpenMP threads of lerobot-train on a CPU; None: cores - workers
     device: str = "cpu"
     seed: int = 1000
     extra_train_args: str = ""  # more lerobot-train flags, space separated
@@ -84,7 +92,30 @@ def _run(cmd: list[str], log_path: Path, env: dict) -> str:
     return "".join(lines)
 
 
-def _initial_drawer_positions(task: str, seeds: list[int], image_size: int) -> np.ndarray:
+# The FR3 kitchen's workspace box in the robot base frame (kitchen counter, microwave, burners,
+# kettle; drops the floor, walls and cabinets).
+FR3_KITCHEN_CROP_MIN = (-0.1, -0.35, -0.17)
+FR3_KITCHEN_CROP_MAX = (0.95, 0.95, 0.5)
+
+
+def is_fr3_kitchen_task(task: str) -> bool:
+    from ..sim.fr3_kitchen import TASKS
+
+    return task in TASKS
+
+
+def _initial_states(task: str, seeds: list[int]) -> np.ndarray:
+    """What each seed randomises, as a vector: the drawer position (MetaWorld) or the kettle
+    position and yaw, the microwave's shift and door angle (FR3 kitchen)."""
+    if is_fr3_kitchen_task(task):
+        from ..sim.fr3_kitchen import sample_task
+
+        params = [sample_task(seed) for seed in seeds]
+        return np.array([[*p.kettle_xy, p.kettle_yaw, p.microwave_shift, p.microwave_angle] for p in params])
+    return _initial_drawer_positions(task, seeds)
+
+
+def _initial_drawer_positions(task: str, seeds: list[int]) -> np.ndarray:
     from ..envs.metaworld_rgbd import MetaworldRGBDEnv
 
     env = MetaworldRGBDEnv(task, image_size=16, cameras=("corner2",))
@@ -124,8 +155,21 @@ def _loss_curve(train_log: str, path: Path) -> list[dict]:
     return rows
 
 
+def _kept_seeds(demos: Path, task: str) -> list[int]:
+    """Seeds of the recorded (kept) demos, from the recorder's summary."""
+    recording = json.loads((demos / "meta" / "trajfm_recording.json").read_text())
+    entry = recording.get("tasks", {}).get(task, recording)
+    return [k["seed"] if isinstance(k, dict) else int(k) for k in entry["kept"]]
+
+
 def run(cfg: MainJobConfig) -> dict:
-    from ..envs.metaworld_rgbd import WORKSPACE_CROP_MAX, WORKSPACE_CROP_MIN
+    fr3 = is_fr3_kitchen_task(cfg.task)
+    if fr3:
+        crop_min, crop_max = FR3_KITCHEN_CROP_MIN, FR3_KITCHEN_CROP_MAX
+    else:
+        from ..envs.metaworld_rgbd import WORKSPACE_CROP_MAX as crop_max, WORKSPACE_CROP_MIN as crop_min, metaworld_tasks
+
+        metaworld_tasks(cfg.task)  # a clear error for an unknown task, before anything runs
 
     work = Path(cfg.work_dir)
     if work.exists():
@@ -145,18 +189,20 @@ def run(cfg: MainJobConfig) -> dict:
     start = time.perf_counter()
 
     t = time.perf_counter()
-    _run(
-        [_bin("lerobot-trajfm-record-metaworld"), f"--task={cfg.task}", f"--num_episodes={cfg.num_demos}",
-         f"--root={demos}", f"--seed={cfg.demo_seed}", f"--image_size={cfg.image_size}"],
-        work / "record.log", env,
-    )  # fmt: skip
+    if fr3:
+        record_cmd = [_bin("lerobot-trajfm-record-fr3-kitchen"), f"--task={cfg.task}", f"--num_episodes={cfg.num_demos}",
+                      f"--root={demos}", f"--seed={cfg.demo_seed}"]  # fmt: skip
+    else:
+        record_cmd = [_bin("lerobot-trajfm-record-metaworld"), f"--task={cfg.task}", f"--num_episodes={cfg.num_demos}",
+                      f"--root={demos}", f"--seed={cfg.demo_seed}", f"--image_size={cfg.image_size}"]  # fmt: skip
+    _run(record_cmd, work / "record.log", env)
     times["record_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
     _run(
         [_bin("lerobot-trajfm-build-point-clouds"), f"--root={demos}", f"--output_root={clouds}",
          f"--num_points={cfg.num_points}", f"--use_rgb={str(cfg.use_rgb).lower()}",
-         f"--crop_min=[{','.join(map(str, WORKSPACE_CROP_MIN))}]", f"--crop_max=[{','.join(map(str, WORKSPACE_CROP_MAX))}]"],
+         f"--crop_min=[{','.join(map(str, crop_min))}]", f"--crop_max=[{','.join(map(str, crop_max))}]"],
         work / "build_point_clouds.log", env,
     )  # fmt: skip
     times["build_point_clouds_s"] = time.perf_counter() - t
@@ -176,16 +222,18 @@ def run(cfg: MainJobConfig) -> dict:
     if cfg.device == "cpu" and "OMP_NUM_THREADS" not in os.environ:
         # Leave a core to each data-loading worker: OpenMP threads that share a core with
         # another busy process spin and slow the whole step down several times over.
-        train_env["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) - cfg.num_workers))
+        threads = cfg.train_threads or max(1, (os.cpu_count() or 1) - cfg.num_workers)
+        train_env["OMP_NUM_THREADS"] = str(threads)
     t = time.perf_counter()
     train_log = _run(train_cmd, work / "train.log", train_env)
     times["train_s"] = time.perf_counter() - t
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
 
     t = time.perf_counter()
+    env_args = (["--env.type=fr3_kitchen_rgbd", f"--env.task={cfg.task}"] if fr3 else
+                ["--env.type=metaworld_rgbd", f"--env.task={cfg.task}", f"--env.image_size={cfg.image_size}"])  # fmt: skip
     _run(
-        [_bin("lerobot-eval"), f"--policy.path={checkpoint}", f"--policy.device={cfg.device}",
-         "--env.type=metaworld_rgbd", f"--env.task={cfg.task}", f"--env.image_size={cfg.image_size}",
+        [_bin("lerobot-eval"), f"--policy.path={checkpoint}", f"--policy.device={cfg.device}", *env_args,
          f"--eval.n_episodes={cfg.eval_episodes}", f"--eval.batch_size={cfg.eval_batch_size}",
          f"--eval.use_async_envs={str(cfg.eval_async_envs).lower()}",
          f"--seed={cfg.eval_seed}", f"--output_dir={eval_dir}"],
@@ -194,13 +242,17 @@ def run(cfg: MainJobConfig) -> dict:
     times["eval_s"] = time.perf_counter() - t
     times["total_s"] = time.perf_counter() - start
 
+    phases = None
+    if fr3:
+        from ..envs.fr3_kitchen_rgbd import add_phase_summary
+
+        phases = add_phase_summary(eval_dir / "eval_info.json")
     info = json.loads((eval_dir / "eval_info.json").read_text())
     overall = info["overall"]
-    recording = json.loads((demos / "meta" / "trajfm_recording.json").read_text())["tasks"][cfg.task]
-    demo_seeds = [k["seed"] for k in recording["kept"]]
+    demo_seeds = _kept_seeds(demos, cfg.task)
     eval_seeds = list(range(cfg.eval_seed, cfg.eval_seed + cfg.eval_episodes))
-    demo_pos = _initial_drawer_positions(cfg.task, demo_seeds, cfg.image_size)
-    eval_pos = _initial_drawer_positions(cfg.task, eval_seeds, cfg.image_size)
+    demo_pos = _initial_states(cfg.task, demo_seeds)
+    eval_pos = _initial_states(cfg.task, eval_seeds)
     min_dist = float(np.linalg.norm(eval_pos[:, None] - demo_pos[None], axis=-1).min())
 
     from .show_point_clouds import ShowPointCloudsConfig, from_dataset, plot_point_clouds
@@ -210,12 +262,13 @@ def run(cfg: MainJobConfig) -> dict:
     summary = {
         "task": cfg.task,
         "success_rate_pct": overall["pc_success"],
+        **({"s1_success_pct": phases["s1_pc"], "s2_given_s1_pct": phases["s2_given_s1_pc"]} if phases else {}),
         "avg_sum_reward": overall["avg_sum_reward"],
         "avg_max_reward": overall.get("avg_max_reward"),
         "n_episodes": overall["n_episodes"],
         "eval_seeds": [eval_seeds[0], eval_seeds[-1]],
         "demo_seeds": demo_seeds,
-        "min_distance_eval_to_demo_initial_state_m": min_dist,
+        "min_distance_eval_to_demo_initial_state": min_dist,  # m (MetaWorld drawer) / mixed units (FR3)
         "times_s": {k: round(v, 1) for k, v in times.items()},
         "final_losses": curve[-1] if curve else None,
         "checkpoint": str(checkpoint),
@@ -232,7 +285,10 @@ def run(cfg: MainJobConfig) -> dict:
                 f"== trajfm main job: {cfg.task} ==",
                 f"success rate      {overall['pc_success']:.1f}% over {overall['n_episodes']} episodes "
                 f"(seeds {eval_seeds[0]}-{eval_seeds[-1]}; demos used seeds {demo_seeds[0]}-{demo_seeds[-1]}, "
-                f"closest initial drawer position {1000 * min_dist:.1f} mm away)",
+                + (f"closest initial state {min_dist:.3f} away in (kettle x, y, yaw, microwave shift, door angle))"
+                   if fr3 else f"closest initial drawer position {1000 * min_dist:.1f} mm away)"),
+                *([f"phases            S1 {phases['s1_pc']:.1f}%, S2 given S1 {phases['s2_given_s1_pc']:.1f}%, "
+                   f"overall {phases['overall_pc']:.1f}%"] if phases else []),
                 f"mean reward       {overall['avg_sum_reward']:.1f} (sum per episode), max {overall.get('avg_max_reward', float('nan')):.2f}",
                 "time              " + ", ".join(f"{k.removesuffix('_s')} {v / 60:.1f} min" for k, v in times.items()),
                 f"checkpoint        {checkpoint}",
