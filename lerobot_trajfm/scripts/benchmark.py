@@ -11,13 +11,14 @@ Prints (and optionally writes as JSON) two tables for one model size:
   between the two action chunks for the same noise (0: identical);
 - on CUDA, the peak GPU memory of each.
 
-``--compile=true`` measures ``--policy.compile=true`` as well: the time of the first (compiling)
-call, then the compiled step / chunk time and the largest difference to eager.
+``--compile=inference`` (or ``all``: training steps too) measures ``--policy.compile=true`` as
+well: the time of the first (compiling) call, then the compiled chunk / step time and the largest
+difference to eager.
 
 Examples::
 
     lerobot-trajfm-benchmark --preset=cpu
-    lerobot-trajfm-benchmark --preset=paper --n_points=8192 --device=cuda --compile=true
+    lerobot-trajfm-benchmark --preset=paper --n_points=8192 --device=cuda --compile=all
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import logging
 import os
 import platform
 import statistics
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -52,7 +54,7 @@ class BenchmarkConfig:
     inference_repeats: int = 10
     warmup: int = 2
     aux_batch_fraction: float = 1.0  # trajfm's rollout terms on part of the batch (1.0 = paper)
-    compile: bool = False  # also measure policy.compile=true (torch.compile)
+    compile: str = "none"  # also measure policy.compile=true: "none", "inference" or "all"
     device: str = "cpu"
     threads: int | None = None  # torch.set_num_threads; default: torch's choice
     seed: int = 0
@@ -149,7 +151,7 @@ def benchmark_training(cfg: BenchmarkConfig, n_points: int) -> dict:
     for objective in ("trajfm", "consistency_fm", "ddpm"):
         results[objective] = _train_once(cfg, n_points, objective, compile=False)
         logging.info("train %-15s %.3f s/step", objective, results[objective]["step_s_median"])
-        if cfg.compile:
+        if cfg.compile == "all":
             results[objective]["compiled"] = _train_once(cfg, n_points, objective, compile=True)
             logging.info("train %-15s compiled %.3f s/step", objective, results[objective]["compiled"]["step_s_median"])
     results["trajfm_over_consistency_fm"] = (
@@ -195,7 +197,7 @@ def benchmark_inference(cfg: BenchmarkConfig, n_points: int) -> dict:
         )
         results[name]["max_abs_diff_to_no_grad"] = float((reference() - chunk).abs().max())
         logging.info("infer %-8s %.1f ms/chunk (no_grad %.1f)", name, results[name]["ms_per_chunk_median"], results[name]["no_grad_ms_median"])
-        if cfg.compile:
+        if cfg.compile in ("inference", "all"):
             torch.manual_seed(cfg.seed)
             compiled = _policy(cfg, n_points, compile=True, **overrides).eval()
             compiled.load_state_dict(policy.state_dict())
@@ -235,10 +237,13 @@ def _cpu_model() -> str:
 
 
 def run(cfg: BenchmarkConfig) -> dict:
+    if cfg.compile not in ("none", "inference", "all"):
+        raise ValueError(f"--compile must be 'none', 'inference' or 'all', got {cfg.compile!r}")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     n_points = cfg.n_points or (8192 if cfg.preset == "paper" else 512)
     result = {
+        "command": " ".join(["lerobot-trajfm-benchmark", *sys.argv[1:]]),
         "config": {**asdict(cfg), "n_points": n_points, "output": str(cfg.output) if cfg.output else None},
         "machine": machine(),
         "train": benchmark_training(cfg, n_points),

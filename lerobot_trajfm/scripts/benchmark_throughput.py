@@ -157,6 +157,7 @@ def run(cfg: ThroughputConfig) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     root = Path(cfg.root) if cfg.root else make_main_job_dataset(work)
     result = {
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
         "config": {**asdict(cfg), "root": str(root), "work_dir": str(work), "output": str(cfg.output) if cfg.output else None},
         "machine": machine(),
         "loader_cpu_s_per_batch": {
