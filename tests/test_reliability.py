@@ -142,3 +142,151 @@ def test_sample_weighting_through_lerobots_update_policy():
     tracker, output, _ = step(FirstSampleOnly())
     assert tracker.loss.val == pytest.approx(float(per_sample[0]), rel=1e-4)
     assert output["sample_weight_mean_weight"] == 0.25
+
+
+# ----------------------------------------------------------------------------------------------
+# 2-3. Resume and reproducible lerobot-train runs
+# ----------------------------------------------------------------------------------------------
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+STEP_LOG = re.compile(r"step:(\d+) .*? loss:([0-9.]+) .*?loss_cfm:([0-9.]+)")
+
+
+def run_cli(name: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    result = subprocess.run(
+        [str(BIN / name), *args], capture_output=True, text=True, cwd=cwd, env=ENV, timeout=900
+    )
+    assert result.returncode == 0, (result.stdout + result.stderr)[-4000:]
+    return result
+
+
+def train_args(root: Path, out: Path, steps: int = 8) -> list[str]:
+    # lr 1e-2 without warm-up, so 8 steps move the weights far enough for a comparison to mean something
+    return [
+        "--policy.type=trajfm", "--policy.down_dims=[32,64]", "--policy.device=cpu",
+        "--policy.optimizer_lr=1e-2", "--policy.scheduler_warmup_steps=0",
+        "--dataset.repo_id=local/toy_pointcloud", f"--dataset.root={root}", f"--output_dir={out}",
+        f"--steps={steps}", "--batch_size=4", "--log_freq=1", "--save_freq=4", "--num_workers=0", "--seed=5",
+    ]  # fmt: skip
+
+
+def logged_losses(result: subprocess.CompletedProcess) -> dict[int, tuple[str, str]]:
+    return {int(m[1]): (m[2], m[3]) for m in STEP_LOG.finditer(result.stdout + result.stderr)}
+
+
+def load_weights(ckpt: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    return load_file(ckpt / "pretrained_model" / "model.safetensors")
+
+
+def assert_same_weights(a: dict, b: dict, atol: float = 0.0) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if atol == 0.0:
+            assert torch.equal(a[key], b[key]), key
+        else:
+            torch.testing.assert_close(a[key], b[key], rtol=0.0, atol=atol, msg=key)
+
+
+@pytest.fixture(scope="module")
+def straight_runs(toy_dataset_root, tmp_path_factory):
+    """The same 8-step lerobot-train command, twice."""
+    base = tmp_path_factory.mktemp("straight")
+    runs = [run_cli("lerobot-train", *train_args(toy_dataset_root, base / f"run{i}"), cwd=base) for i in (0, 1)]
+    return base, runs
+
+
+def test_same_lerobot_train_command_gives_the_same_losses_and_checkpoints(straight_runs):
+    base, (first, second) = straight_runs
+    losses = logged_losses(first)
+    assert sorted(losses) == list(range(1, 9))
+    assert logged_losses(second) == losses
+    for step in ("000004", "000008"):
+        assert_same_weights(load_weights(base / "run0/checkpoints" / step), load_weights(base / "run1/checkpoints" / step))
+    for name in ("optimizer_state.safetensors", "rng_state.safetensors"):
+        a = (base / "run0/checkpoints/000008/training_state" / name).read_bytes()
+        assert a == (base / "run1/checkpoints/000008/training_state" / name).read_bytes(), name
+
+
+def test_resume_continues_an_interrupted_run_exactly(straight_runs, tmp_path):
+    """4 steps + resume 4 == 8 straight: weights, EMA and its warm-up counter, optimizer, LR, noise."""
+    base, (straight, _) = straight_runs
+    # an interrupted run: its output dir holds the step-4 checkpoint only
+    interrupted = tmp_path / "interrupted"
+    shutil.copytree(base / "run0/checkpoints/000004", interrupted / "checkpoints/000004", symlinks=True)
+    config = interrupted / "checkpoints/000004/pretrained_model/train_config.json"
+    resumed = run_cli(
+        "lerobot-train", f"--config_path={config}", "--resume=true", f"--output_dir={interrupted}", cwd=tmp_path
+    )
+    log = resumed.stdout + resumed.stderr
+    assert "Resuming data order at epoch 0, sample 16" in log
+    losses = logged_losses(resumed)
+    assert sorted(losses) == [5, 6, 7, 8]
+    assert losses == {k: v for k, v in logged_losses(straight).items() if k > 4}
+    # Bit-identical on this CPU: same weights, same optimizer and RNG restore, same batches and the
+    # same training noise (the policy's generator is a function of its saved seed and step count).
+    done = load_weights(interrupted / "checkpoints/000008")
+    expected = load_weights(base / "run0/checkpoints/000008")
+    assert_same_weights(done, expected)
+    assert int(done["ema.n_averaged"]) == 8 and int(done["train_step"]) == 8
+    assert not torch.equal(done["ema.module.velocity_net.unet.final_conv.1.weight"], load_weights(base / "run0/checkpoints/000004")["ema.module.velocity_net.unet.final_conv.1.weight"])
+    state = interrupted / "checkpoints/000008/training_state"
+    assert json.loads((state / "training_step.json").read_text())["step"] == 8
+    assert (state / "optimizer_state.safetensors").read_bytes() == (
+        base / "run0/checkpoints/000008/training_state/optimizer_state.safetensors"
+    ).read_bytes()
+    assert json.loads((state / "scheduler_state.json").read_text()) == json.loads(
+        (base / "run0/checkpoints/000008/training_state/scheduler_state.json").read_text()
+    )
+
+
+@pytest.fixture(scope="module")
+def metaworld_checkpoint(tmp_path_factory) -> Path:
+    """An (untrained) trajfm checkpoint for metaworld_rgbd: config with the cloud recipes,
+    weights, both processor pipelines, built from a 1-episode recorded dataset."""
+    pytest.importorskip("metaworld")
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_trajfm import TrajFMConfig
+    from lerobot_trajfm.datasets.build_point_clouds import BuildPointCloudsConfig, build_point_clouds
+    from lerobot_trajfm.datasets.io import load_local_dataset
+    from lerobot_trajfm.datasets.record_metaworld import RecordMetaworldConfig, record
+    from lerobot_trajfm.envs.metaworld_rgbd import WORKSPACE_CROP_MAX, WORKSPACE_CROP_MIN
+
+    base = tmp_path_factory.mktemp("mw")
+    record(RecordMetaworldConfig(task="drawer-open-v3", num_episodes=1, root=base / "demos", seed=0, image_size=64))
+    build_point_clouds(
+        BuildPointCloudsConfig(
+            root=base / "demos", output_root=base / "clouds", num_points=64,
+            crop_min=list(WORKSPACE_CROP_MIN), crop_max=list(WORKSPACE_CROP_MAX),
+        )
+    )  # fmt: skip
+    ds = load_local_dataset(base / "clouds")
+    torch.manual_seed(0)
+    cfg = TrajFMConfig(device="cpu", down_dims=(32, 64), num_inference_steps=2)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    ckpt = base / "ckpt"
+    policy.save_pretrained(ckpt)
+    pre.save_pretrained(ckpt)
+    post.save_pretrained(ckpt)
+    return ckpt
+
+
+def test_same_lerobot_eval_command_gives_the_same_episodes(metaworld_checkpoint, tmp_path):
+    def evaluate(out: Path) -> list[dict]:
+        run_cli(
+            "lerobot-eval", f"--policy.path={metaworld_checkpoint}", "--policy.device=cpu",
+            "--env.type=metaworld_rgbd", "--env.task=drawer-open-v3", "--env.image_size=64",
+            "--env.episode_length=20", "--eval.n_episodes=2", "--eval.batch_size=2", "--seed=1000",
+            f"--output_dir={out}", cwd=tmp_path,
+        )  # fmt: skip
+        info = json.loads((out / "eval_info.json").read_text())
+        (task,) = info["per_task"]
+        return {key: task["metrics"][key] for key in ("sum_rewards", "max_rewards", "successes")}
+
+    # lerobot-eval seeds torch's global RNG (--seed), from which select_action draws each chunk's
+    # x0; the env episodes are seeded from the same --seed: per-episode results are exact.
+    first, second = evaluate(tmp_path / "a"), evaluate(tmp_path / "b")
+    assert len(first["sum_rewards"]) == 2 and first["sum_rewards"][0] != first["sum_rewards"][1]
+    assert first == second
