@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from collections import deque
 from types import SimpleNamespace
 
@@ -220,6 +221,14 @@ class TrajFMPolicy(PreTrainedPolicy):
     def __init__(self, config: TrajFMConfig, **kwargs):
         super().__init__(config)
         config.validate_features()
+        if config.use_ema and os.environ.get("ACCELERATE_USE_FSDP", "false").lower() in ("1", "true", "yes"):
+            # FSDP shards and flattens the parameters of the wrapped policy, the EMA copy inside it
+            # included, and the per-step EMA update reads the unwrapped module's full parameters.
+            raise ValueError(
+                "trajfm does not support FSDP with policy.use_ema=true (the EMA copy of the weights "
+                "lives inside the policy and is updated from the unsharded parameters). Use DDP "
+                "(torchrun / accelerate launch --multi_gpu without an FSDP config): the models fit one GPU."
+            )
         self.config = config
         self.model = TrajFMModel(config)
         self.ema = (
