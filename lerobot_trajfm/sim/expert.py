@@ -33,7 +33,9 @@ ANGULAR_SPEED = 0.06  # mean rad / step
 DOOR_TARGET = -0.85  # rad: past the kitchen's goal (-0.75)
 KETTLE_HANDLE_HEIGHT = 0.259  # handle centre above the kettle's origin (kettle_site)
 DOOR_PITCH = np.deg2rad(30.0)  # hand pitch below horizontal when grasping the door handle
-KETTLE_PITCH = np.deg2rad(45.0)  # hand pitch from pointing down when grasping the kettle
+KETTLE_PITCH = np.deg2rad(62.0)  # hand pitch from pointing down when grasping the kettle
+RELEASE_SHIFT = 0.006  # m: how far the hand moves the lower finger off the handle after letting go
+KETTLE_AZIMUTHS = np.deg2rad([0.0, 35.0, -35.0])  # candidate directions of that pitch (0: towards the robot)
 KETTLE_LIFT = 0.06  # m above the stove while carrying
 HANDLE_IN_DOOR = np.array([0.475, -0.108, 0.0])  # microhandle_site in the door's frame
 
@@ -91,7 +93,7 @@ class MicrowaveKettleExpert:
         y = along  # fingers close along the door plane, across the vertical handle
         rotations = [np.stack([np.cross(sign * y, z), sign * y, z], axis=1) for sign in (1.0, -1.0)]
         pre = handle - 0.13 * z
-        grasp = make_pose(self._most_reachable(sim, rotations, [pre, handle]), handle)
+        grasp = make_pose(self._most_reachable(sim, rotations, lambda r: [make_pose(r, pre), make_pose(r, handle)]), handle)
         self._go(make_pose(grasp[:3, :3], pre), 0.0)
         self._go(grasp, 0.0, APPROACH_SPEED)
         self._hold(8, 1.0)
@@ -115,29 +117,40 @@ class MicrowaveKettleExpert:
         k_rot = base_inv[:3, :3] @ Rotation.from_quat([kettle[4], kettle[5], kettle[6], kettle[3]]).as_matrix()
         handle = (base_inv @ np.append(kettle[:3], 1.0))[:3] + k_rot @ [0.0, 0.0, KETTLE_HANDLE_HEIGHT]
         goal_handle = (base_inv @ np.append(KETTLE_GOAL[:3], 1.0))[:3] + [0.0, 0.0, KETTLE_HANDLE_HEIGHT + 0.005]
-        # The handle is a horizontal bar along the kettle's x. The hand approaches it in the
-        # plane across the bar, pitched by KETTLE_PITCH from pointing down so that the wrist
-        # comes from the robot's side: over the back burner, a hand pointing straight down puts
-        # the wrist (link 6) into the knob panel and the range hood above the burner.
+        # The handle is a horizontal bar along the kettle's x; the fingers close across it. The
+        # hand is pitched by KETTLE_PITCH from pointing down, towards the robot (and, as a
+        # candidate, turned by KETTLE_AZIMUTHS about the vertical, along the bar): over the back
+        # burner, a hand pointing straight down puts the wrist into the knob panel and the range
+        # hood above the burner.
         bar = k_rot[:, 0] * np.array([1.0, 1.0, 0.0])
         bar /= np.linalg.norm(bar)
         away = np.cross([0.0, 0.0, 1.0], bar)  # horizontal, across the bar
         if away @ (handle * np.array([1.0, 1.0, 0.0])) < 0:  # pointing away from the robot
             away = -away
-        z = np.cos(KETTLE_PITCH) * np.array([0.0, 0.0, -1.0]) + np.sin(KETTLE_PITCH) * away
-        y = np.cross(z, bar)  # fingers close across the bar
         lift = np.array([0.0, 0.0, KETTLE_LIFT])
         # In transport the hand turns about the vertical by the kettle's yaw error, so that the
         # kettle arrives with the goal's orientation (the kitchen's 7-d test counts the
-        # quaternion: a kettle kept at a randomised yaw of 0.5 rad fails it). Of the two
-        # symmetric grasps, take the one that is reachable with most joint margin at the grasp
-        # and above the burner.
+        # quaternion: a kettle kept at a randomised yaw of 0.5 rad fails it). Of the candidate
+        # grasps (pitch azimuths, each with the two symmetric finger orders), take the one that
+        # is reachable with most joint margin, at the grasp and above and on the burner, without
+        # running the arm into the kitchen.
         goal_rot = base_inv[:3, :3] @ Rotation.from_quat([*KETTLE_GOAL[4:], KETTLE_GOAL[3]]).as_matrix()
         turn = np.arctan2(goal_rot[1, 0], goal_rot[0, 0]) - np.arctan2(k_rot[1, 0], k_rot[0, 0])
         turn = rotation_z((turn + np.pi) % (2 * np.pi) - np.pi)
-        rotations = [np.stack([np.cross(sign * y, z), sign * y, z], axis=1) for sign in (1.0, -1.0)]
-        pre = handle - 0.12 * z
-        grasp_rot = self._most_reachable(sim, rotations, [pre, handle, goal_handle + lift], turn)
+        rotations = []
+        for azimuth in KETTLE_AZIMUTHS:
+            tilt = np.cos(azimuth) * away + np.sin(azimuth) * bar
+            z = np.cos(KETTLE_PITCH) * np.array([0.0, 0.0, -1.0]) + np.sin(KETTLE_PITCH) * tilt
+            y = np.cross(z, bar)
+            y /= np.linalg.norm(y)
+            rotations += [np.stack([np.cross(sign * y, z), sign * y, z], axis=1) for sign in (1.0, -1.0)]
+
+        def path(rotation: np.ndarray) -> list[np.ndarray]:
+            return [make_pose(rotation, handle - 0.12 * rotation[:, 2]), make_pose(rotation, handle),
+                    make_pose(turn @ rotation, goal_handle + lift), make_pose(turn @ rotation, goal_handle)]  # fmt: skip
+
+        grasp_rot = self._most_reachable(sim, rotations, path)
+        pre = handle - 0.12 * grasp_rot[:, 2]
         place_rot = turn @ grasp_rot
         grasp = make_pose(grasp_rot, handle)
         self._go(make_pose(grasp_rot, pre), 0.0)
@@ -147,23 +160,24 @@ class MicrowaveKettleExpert:
         self._go(make_pose(place_rot, goal_handle + lift), 1.0, CARRY_SPEED)
         self._go(make_pose(place_rot, goal_handle), 1.0, APPROACH_SPEED)
         self._hold(8, 0.0)
-        self._go(make_pose(place_rot, goal_handle - 0.10 * place_rot[:, 2]), 0.0, APPROACH_SPEED)
+        # Let go cleanly: in the pitched hand the handle rests on the lower finger, which would
+        # drag the kettle along when the hand backs off; first drop that finger away from it.
+        y_down = place_rot[:, 1] * (-1.0 if place_rot[2, 1] > 0 else 1.0)
+        clear = goal_handle + RELEASE_SHIFT * y_down
+        self._go(make_pose(place_rot, clear), 0.0, APPROACH_SPEED)
+        self._go(make_pose(place_rot, clear - 0.10 * place_rot[:, 2]), 0.0, APPROACH_SPEED)
 
     @staticmethod
-    def _most_reachable(sim: FR3KitchenSim, rotations: list[np.ndarray], positions: list[np.ndarray],
-                        last_turn: np.ndarray | None = None) -> np.ndarray:
+    def _most_reachable(sim: FR3KitchenSim, rotations: list[np.ndarray], path) -> np.ndarray:
         """The hand orientation whose IK solutions (from the arm's present joints, through the
-        given positions in turn) keep the largest margin to the FR3's joint limits (the two
-        symmetric grasps differ by a half turn of the wrist, which decides whether joint 7
-        runs into its limit), reach the positions and do not run the arm into the kitchen
-        (the other grasp can put the wrist into the range hood above the back burner)."""
+        poses ``path(rotation)`` in turn) keep the largest margin to the FR3's joint limits (the
+        symmetric grasps differ by a half turn of the wrist, which decides whether joint 7 runs
+        into its limit), reach the poses and do not run the arm into the kitchen."""
         lower, upper = sim.ik.model.jnt_range[:7, 0], sim.ik.model.jnt_range[:7, 1]
         best, best_score = rotations[0], -np.inf
         for rotation in rotations:
             score = np.inf
-            poses = [make_pose(rotation, p) for p in positions]
-            if last_turn is not None:  # the last position is reached with the hand turned
-                poses[-1] = make_pose(last_turn @ rotation, positions[-1])
+            poses = path(rotation)
             for q, pose in zip(sim.ik.solve_path(poses, iterations=60), poses, strict=True):
                 error = np.linalg.norm(sim.ik.tcp_pose_of(q)[:3, 3] - pose[:3, 3])
                 margin = float(np.min(np.minimum(q - lower, upper - q)))

@@ -62,10 +62,12 @@ BONUS_THRESH = 0.3
 TOP_LEFT_BURNER = "Burner 4"
 # Placement on top of the kitchen's 7-d threshold (which alone accepts a kettle held 20 cm
 # above the burner): resting on the burner (centre within 10 cm, height within 3 cm of the
-# goal), upright (tilt < 15 deg) and let go (no finger touches it).
+# goal), upright (tilt < 15 deg) and let go (no part of the robot touches it), for
+# PLACE_HOLD_STEPS control steps in a row.
 PLACE_XY_TOL = 0.10
 PLACE_Z_TOL = 0.03
 PLACE_TILT_DEG = 15.0
+PLACE_HOLD_STEPS = 20  # ... for 1 s in a row (a kettle dragged by the retreating hand fails)
 COMMAND_WINDUP = (0.05, 0.3)  # max distance (m, rad) of the commanded TCP pose from the measured one
 
 # Neutral start (Franka convention): the hand above the stove, pointing down.
@@ -152,7 +154,8 @@ class FR3KitchenSim:
         self._microwave_joint = m.joint("microwave")
         self._microwave_body = m.body("microwave").id
         self._microwave_pos0 = m.body_pos[self._microwave_body].copy()
-        self._finger_geoms = {g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name in ("panda0_leftfinger", "panda0_rightfinger")}
+        robot_bodies = {m.body(b).id for b in ROBOT_BODIES}
+        self._robot_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_bodies}
         self._kettle_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] in (self._kettle_body, self._kettle_body + 1)}
         self._burner = m.body(TOP_LEFT_BURNER).id
         self._camera_ids = {name: m.camera(name).id for name in self.mounts}
@@ -165,6 +168,7 @@ class FR3KitchenSim:
         self.steps = 0
         self.s1_step: int | None = None
         self.s2_step: int | None = None
+        self._placed_for = 0
         self._q_target = np.zeros(7)
         self._cmd = np.eye(4)
         self._gripper = 0.0
@@ -200,6 +204,7 @@ class FR3KitchenSim:
         self.params = params
         self.steps = 0
         self.s1_step = self.s2_step = None
+        self._placed_for = 0
 
     def step(self, action: np.ndarray) -> None:
         """One 20 Hz control step with a 7-d action (already validated and limited)."""
@@ -223,7 +228,10 @@ class FR3KitchenSim:
         s = self.phase_success()
         if s["s1"] and self.s1_step is None:
             self.s1_step = self.steps
-        if s["s2"] and self.s1_step is not None and self.s2_step is None:
+        # S2 counts once the kettle has stayed placed (and untouched) for PLACE_HOLD_STEPS steps
+        # in a row: a kettle dragged along by the retreating hand is not placed.
+        self._placed_for = self._placed_for + 1 if s["s2"] else 0
+        if self._placed_for >= PLACE_HOLD_STEPS and self.s1_step is not None and self.s2_step is None:
             self.s2_step = self.steps
 
     @property
@@ -248,12 +256,13 @@ class FR3KitchenSim:
         k = self._kettle_joint.qposadr[0]
         return self.data.qpos[k : k + 7].copy()
 
-    def kettle_touched_by_fingers(self) -> bool:
+    def kettle_touched_by_robot(self) -> bool:
+        """Whether any part of the robot (fingers, hand, links) touches the kettle."""
         d = self.data
         for i in range(d.ncon):
             c = d.contact[i]
             pair = {int(c.geom1), int(c.geom2)}
-            if pair & self._finger_geoms and pair & self._kettle_geoms:
+            if pair & self._robot_geoms and pair & self._kettle_geoms:
                 return True
         return False
 
@@ -286,7 +295,7 @@ class FR3KitchenSim:
         on_burner = np.linalg.norm(kettle[:2] - burner[:2]) < PLACE_XY_TOL and abs(kettle[2] - KETTLE_GOAL[2]) < PLACE_Z_TOL
         up = Rotation.from_quat([kettle[4], kettle[5], kettle[6], kettle[3]]).apply([0.0, 0.0, 1.0])
         upright = up[2] > np.cos(np.deg2rad(PLACE_TILT_DEG))
-        s2 = bool(kitchen and on_burner and upright and not self.kettle_touched_by_fingers())
+        s2 = bool(kitchen and on_burner and upright and not self.kettle_touched_by_robot())
         return {"s1": bool(s1), "s2": s2}
 
     def info(self) -> dict:

@@ -18,13 +18,13 @@ from .scene import ARM_JOINTS, BASE_BODY, FINGER_JOINTS, FR3_VELOCITY_LIMITS, TC
 
 
 class DifferentialIK:
-    def __init__(self, dt: float, *, posture_cost: float = 1e-2, solver: str = "daqp") -> None:
+    def __init__(self, dt: float, *, posture_cost: float = 1e-2, posture_gain: float = 0.1, solver: str = "daqp") -> None:
         self.dt = float(dt)
         self.model = build_ik_model()
         self.configuration = mink.Configuration(self.model)
         self.solver = solver
         self.tcp_task = mink.FrameTask(TCP_SITE, "site", position_cost=1.0, orientation_cost=0.5, lm_damping=1e-3)
-        self.posture_task = mink.PostureTask(self.model, cost=posture_cost)
+        self.posture_task = mink.PostureTask(self.model, cost=posture_cost, gain=posture_gain)
         self.limits = [
             mink.ConfigurationLimit(self.model, gain=0.95),
             mink.VelocityLimit(self.model, {name: v for name, v in zip(ARM_JOINTS, FR3_VELOCITY_LIMITS, strict=True)}),
