@@ -92,6 +92,8 @@ class CameraCalibration:
         self.intrinsics = np.asarray(self.intrinsics, dtype=np.float64)
         if self.intrinsics.shape != (3, 3):
             raise ValueError(f"intrinsics must be 3x3, got shape {self.intrinsics.shape}")
+        if not np.isfinite(self.intrinsics).all() or self.intrinsics[0, 0] <= 0 or self.intrinsics[1, 1] <= 0:
+            raise ValueError(f"intrinsics must be finite with focal lengths fx, fy > 0, got {self.intrinsics.tolist()}")
         if self.extrinsics is not None:
             self.extrinsics = check_pose(self.extrinsics, "extrinsics")
 
@@ -109,7 +111,10 @@ class CameraCalibration:
 
 
 def check_pose(pose, name: str = "pose") -> np.ndarray:
-    pose = np.asarray(pose, dtype=np.float64)
+    try:
+        pose = np.asarray(pose, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name} must be a 4x4 numeric transform ({error})") from None
     if pose.shape != (4, 4):
         raise ValueError(f"{name} must be a 4x4 transform, got shape {pose.shape}")
     if not np.allclose(pose[3], [0, 0, 0, 1]) or not np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-4):
@@ -175,10 +180,16 @@ def crop_mask(points: np.ndarray, low, high) -> np.ndarray:
 
 
 def farthest_point_indices(points: np.ndarray, n: int) -> np.ndarray:
-    """n indices by farthest point sampling (fpsample QuickFPS), starting from point 0."""
+    """n indices by farthest point sampling (fpsample QuickFPS), starting from point 0.
+
+    The KD-tree height is 7 (buckets of 128 points); fpsample needs 2**height <= the number of
+    points, so smaller clouds (more than n, fewer than 128 points) use a lower tree."""
     import fpsample
 
-    return fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(points, dtype=np.float32), n, 7, start_idx=0).astype(np.int64)
+    height = max(1, min(7, len(points).bit_length() - 1))
+    return fpsample.bucket_fps_kdline_sampling(
+        np.ascontiguousarray(points, dtype=np.float32), n, height, start_idx=0
+    ).astype(np.int64)
 
 
 def uniform_indices(count: int, n: int, seed: int) -> np.ndarray:

@@ -319,11 +319,19 @@ class TrajFMConfig(PreTrainedConfig):
         """Called by LeRobot's make_policy with the dataset's features: keep the cloud recipes."""
         from ..processors.rgbd_to_point_cloud import RECIPE_INFO
 
-        self.point_cloud_recipes = {
-            key.removeprefix(POINT_CLOUD_PREFIX): dict(ft["info"][RECIPE_INFO])
-            for key, ft in features.items()
-            if key.startswith(POINT_CLOUD_PREFIX) and RECIPE_INFO in (ft.get("info") or {})
-        }
+        recipes = {}
+        for key, ft in features.items():
+            info = ft.get("info") or {}
+            if not key.startswith(POINT_CLOUD_PREFIX) or RECIPE_INFO not in info:
+                continue  # a cloud without a recipe: trained on as is, deployed with clouds only
+            recipe = info[RECIPE_INFO]
+            if not isinstance(recipe, dict) or not isinstance(recipe.get("calibration"), dict):
+                raise ValueError(
+                    f"dataset feature '{key}': info['{RECIPE_INFO}'] in meta/info.json must be the cloud's recipe "
+                    f"(a dict with 'calibration', 'spec', ...), got {type(recipe).__name__}"
+                )
+            recipes[key.removeprefix(POINT_CLOUD_PREFIX)] = dict(recipe)
+        self.point_cloud_recipes = recipes
 
     # ----- LeRobot hooks -----
     def get_optimizer_preset(self) -> AdamWConfig:

@@ -330,7 +330,19 @@ class TrajFMPolicy(PreTrainedPolicy):
         missing = [key for key in self._observation_keys if key not in batch]
         if missing:
             raise KeyError(f"trajfm.select_action: observation is missing {missing}")
-        self._queues = populate_queues(self._queues, {key: batch[key] for key in self._observation_keys})
+        checked = self._prepare_inputs({key: batch[key] for key in self._observation_keys}, training=False)
+        for key in self._observation_keys:  # one step per call: (B, *shape), float32, finite
+            if batch[key].ndim != len(self.config.input_features[key].shape) + 1:
+                raise ValueError(
+                    f"trajfm.select_action: '{key}' must be one step (B, *{tuple(self.config.input_features[key].shape)}), "
+                    f"got {tuple(batch[key].shape)}"
+                )
+            if self._queues[key] and self._queues[key][-1].shape[0] != batch[key].shape[0]:
+                raise ValueError(
+                    f"trajfm.select_action: '{key}' has batch size {batch[key].shape[0]}, the previous step had "
+                    f"{self._queues[key][-1].shape[0]} (call reset() between episodes)"
+                )
+        self._queues = populate_queues(self._queues, {key: checked[key][:, -1] for key in self._observation_keys})
         if len(self._queues[ACTION]) == 0:
             stacked = {key: torch.stack(list(self._queues[key]), dim=1) for key in self._observation_keys}
             actions = self.predict_action_chunk(stacked, noise=noise)
@@ -343,10 +355,24 @@ class TrajFMPolicy(PreTrainedPolicy):
         n_obs = self.config.n_obs_steps
         required = list(self._observation_keys) + ([ACTION] if training else [])
         prepared = dict(batch)
+        batch_size = None
         for key in required:
             if key not in batch:
                 raise KeyError(f"trajfm: batch is missing feature '{key}' (has {sorted(batch)})")
             value = batch[key]
+            if not isinstance(value, torch.Tensor):
+                raise TypeError(f"trajfm: batch feature '{key}' must be a torch.Tensor, got {type(value).__name__}")
+            if not value.is_floating_point():
+                raise TypeError(f"trajfm: batch feature '{key}' must be a floating-point tensor, got {value.dtype}")
+            if value.ndim == 0 or value.shape[0] == 0:
+                raise ValueError(f"trajfm: batch feature '{key}' has no samples (shape {tuple(value.shape)})")
+            if batch_size is None:
+                batch_size = value.shape[0]
+            elif value.shape[0] != batch_size:
+                raise ValueError(f"trajfm: batch feature '{key}' has {value.shape[0]} samples, other features {batch_size}")
+            if value.dtype != torch.float32:  # float64 / float16 inputs: the networks' dtype
+                value = value.float()
+                prepared[key] = value
             if not torch.isfinite(value).all():
                 raise ValueError(f"trajfm: batch feature '{key}' contains NaN or inf values")
             if key == ACTION:
@@ -367,6 +393,14 @@ class TrajFMPolicy(PreTrainedPolicy):
                     f"got {tuple(value.shape)}"
                 )
             prepared[key] = value
+        if training and ACTION_IS_PAD in batch:
+            pad = batch[ACTION_IS_PAD]
+            expected = (batch_size, self.config.horizon)
+            if not isinstance(pad, torch.Tensor) or pad.dtype != torch.bool or tuple(pad.shape) != expected:
+                raise ValueError(
+                    f"trajfm: '{ACTION_IS_PAD}' must be a bool tensor of shape {expected}, got "
+                    f"{getattr(pad, 'dtype', type(pad).__name__)} {tuple(getattr(pad, 'shape', ()))}"
+                )
         return prepared
 
     # ----- loading -----

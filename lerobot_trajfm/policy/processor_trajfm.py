@@ -21,13 +21,13 @@ statistics the normaliser is built with (and saved with the checkpoint):
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 
-from lerobot.configs.types import PipelineFeatureType, PolicyFeature
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
     AddBatchDimensionProcessorStep,
     DeviceProcessorStep,
@@ -52,23 +52,55 @@ MIN_RANGE = 1e-4
 @ProcessorStepRegistry.register(name="trajfm_point_cloud_batch")
 @dataclass
 class AddPointCloudBatchDimStep(ObservationProcessorStep):
-    """Give unbatched point clouds ``(N, C)`` a batch axis, converting numpy to float32 tensors.
+    """Give unbatched point clouds ``(N, C)`` a batch axis, converting numpy to float32 tensors;
+    check the policy's inputs before they reach the normaliser.
 
     LeRobot's ``AddBatchDimensionProcessorStep`` only knows state and image keys, so a single
     observation at deployment would otherwise reach the policy without its batch axis.
+
+    ``features`` (feature key -> shape, filled by :func:`make_trajfm_pre_post_processors`; empty
+    in pipelines saved by 0.1.0, which then skip the check): each present feature must be a
+    floating-point tensor or array whose shape ends in that shape, with finite values; float64
+    / float16 become float32. Anything else is a ``ValueError`` / ``TypeError`` naming the
+    feature, instead of a broadcasting error from inside the normaliser.
     """
+
+    features: dict[str, list[int]] = field(default_factory=dict)
+
+    def get_config(self) -> dict[str, Any]:
+        return {"features": {key: list(shape) for key, shape in self.features.items()}}
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         observation = dict(observation)
         for key, value in observation.items():
-            if not key.startswith(POINT_CLOUD_PREFIX):
+            if not key.startswith(POINT_CLOUD_PREFIX) and key not in self.features:
                 continue
             if isinstance(value, np.ndarray):
+                if not np.issubdtype(value.dtype, np.floating):
+                    raise TypeError(f"trajfm: observation '{key}' must hold floats, got numpy {value.dtype}")
                 value = torch.from_numpy(np.ascontiguousarray(value, dtype=np.float32))
-            if isinstance(value, torch.Tensor) and value.ndim == 2:
+            if key in self.features:
+                value = self._checked(key, value, tuple(self.features[key]))
+            if isinstance(value, torch.Tensor) and key.startswith(POINT_CLOUD_PREFIX) and value.ndim == 2:
                 value = value.unsqueeze(0)
             observation[key] = value
         return observation
+
+    @staticmethod
+    def _checked(key: str, value: Any, shape: tuple[int, ...]) -> torch.Tensor:
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"trajfm: observation '{key}' must be a tensor or numpy array, got {type(value).__name__}")
+        if not value.is_floating_point():
+            raise TypeError(f"trajfm: observation '{key}' must hold floats, got {value.dtype}")
+        if value.ndim < len(shape) or tuple(value.shape[value.ndim - len(shape) :]) != shape:
+            raise ValueError(f"trajfm: observation '{key}' must end in shape {shape}, got {tuple(value.shape)}")
+        if value.numel() == 0:
+            raise ValueError(f"trajfm: observation '{key}' is empty (shape {tuple(value.shape)})")
+        if value.dtype != torch.float32:
+            value = value.float()
+        if not torch.isfinite(value).all():
+            raise ValueError(f"trajfm: observation '{key}' contains NaN or inf values")
+        return value
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
@@ -148,7 +180,9 @@ def make_trajfm_pre_post_processors(
         RenameObservationsProcessorStep(rename_map={}),
         AddBatchDimensionProcessorStep(),
         *([RGBDToPointCloudStep(cameras=config.point_cloud_recipes)] if config.point_cloud_recipes else []),
-        AddPointCloudBatchDimStep(),
+        AddPointCloudBatchDimStep(
+            features={key: list(ft.shape) for key, ft in config.input_features.items() if ft.type is not FeatureType.VISUAL}
+        ),
         DeviceProcessorStep(device=config.device),
         NormalizerProcessorStep(
             features={**config.input_features, **config.output_features},

@@ -88,7 +88,14 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
     cameras: dict[str, dict] = field(default_factory=dict)
 
     def __post_init__(self):
-        self._configs = {name: CameraCloudConfig(**cfg) for name, cfg in self.cameras.items()}
+        self._configs = {}
+        for name, cfg in self.cameras.items():
+            try:
+                if not isinstance(cfg, dict) or not isinstance(cfg.get("calibration"), dict):
+                    raise ValueError("the recipe needs a 'calibration' dict (intrinsics, extrinsics)")
+                self._configs[name] = CameraCloudConfig(**cfg)
+            except (TypeError, ValueError, KeyError) as error:
+                raise ValueError(f"camera '{name}': invalid point-cloud recipe: {error}") from None
 
     def get_config(self) -> dict[str, Any]:
         return {"cameras": self.cameras}
@@ -109,7 +116,9 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
                 f"camera '{camera}': observation has no depth '{depth_key}' to build '{POINT_CLOUD_KEY.format(camera=camera)}' "
                 f"(observation keys: {sorted(observation)})"
             )
-        raw = _depth_without_channel(_to_numpy(observation[depth_key]))
+        raw = _depth_without_channel(_numeric(observation[depth_key], depth_key, camera))
+        if raw.ndim < 2 or raw.size == 0:
+            raise PointCloudError(f"camera '{camera}': depth '{depth_key}' must be (..., [1,] H, W), got shape {raw.shape}")
         lead, size = raw.shape[:-2], raw.shape[-2:]
         depth = raw.reshape(-1, *size).astype(np.float64) * DEPTH_UNITS[cfg.depth_unit]
         frames = depth.shape[0]
@@ -117,7 +126,15 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
         if cfg._spec.use_rgb:
             if rgb_key not in observation:
                 raise KeyError(f"camera '{camera}': use_rgb is set but the observation has no colour '{rgb_key}'")
-            rgb = _channels_last(_to_numpy(observation[rgb_key])).reshape(frames, *size, 3)
+            try:
+                rgb = _channels_last(_numeric(observation[rgb_key], rgb_key, camera))
+            except PointCloudError as error:
+                raise PointCloudError(f"camera '{camera}': '{rgb_key}': {error}") from None
+            if rgb.ndim < 3 or rgb.shape[-3:-1] != size or rgb.size != frames * size[0] * size[1] * 3:
+                raise PointCloudError(
+                    f"camera '{camera}': colour '{rgb_key}' {rgb.shape} does not match depth '{depth_key}' {raw.shape}"
+                )
+            rgb = rgb.reshape(frames, *size, 3)
         poses = self._poses(observation, camera, cfg, frames)
         intrinsics = self._per_frame(observation, INTRINSICS_KEY.format(camera=camera), (3, 3), frames, camera=camera)
         clouds = []
@@ -160,9 +177,11 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
     def _per_frame(observation, key, shape, frames, *, camera) -> np.ndarray | None:
         if key not in observation:
             return None
-        value = _to_numpy(observation[key]).astype(np.float64)
-        if value.shape[-2:] != shape:
-            raise PointCloudError(f"camera '{camera}': '{key}' must end in shape {shape}, got {value.shape}")
+        value = _numeric(observation[key], key, camera).astype(np.float64)
+        if value.shape[-2:] != shape or value.size != frames * shape[0] * shape[1]:
+            raise PointCloudError(
+                f"camera '{camera}': '{key}' must be one {shape} per depth frame ({frames}), got shape {value.shape}"
+            )
         return value.reshape(frames, *shape)
 
     def transform_features(
@@ -174,6 +193,14 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
                 type=FeatureType.STATE, shape=(cfg._spec.num_points, cfg._spec.channels)
             )
         return {**features, PipelineFeatureType.OBSERVATION: observation}
+
+
+def _numeric(value, key: str, camera: str) -> np.ndarray:
+    """``value`` as a real-valued numpy array, or a PointCloudError naming the camera and key."""
+    array = _to_numpy(value)
+    if not (np.issubdtype(array.dtype, np.number) or array.dtype == np.bool_) or np.iscomplexobj(array):
+        raise PointCloudError(f"camera '{camera}': '{key}' must be a numeric array, got {type(value).__name__} of {array.dtype}")
+    return array
 
 
 def _to_numpy(value) -> np.ndarray:
@@ -193,9 +220,9 @@ def _depth_without_channel(depth: np.ndarray) -> np.ndarray:
 
 def _channels_last(rgb: np.ndarray) -> np.ndarray:
     """(..., 3, H, W) -> (..., H, W, 3); channels-last input is returned as is."""
-    if rgb.shape[-1] == 3:
+    if rgb.ndim >= 3 and rgb.shape[-1] == 3:
         return rgb
-    if rgb.shape[-3] == 3:
+    if rgb.ndim >= 3 and rgb.shape[-3] == 3:
         return np.moveaxis(rgb, -3, -1)
     raise PointCloudError(f"colour frame must have 3 channels first or last, got shape {rgb.shape}")
 
