@@ -28,7 +28,7 @@ from lerobot_trajfm.robots.embodiments import EMBODIMENTS, FRANKA_FR3, SPOT
 from lerobot_trajfm.robots.make_dataset import MakeRobotDatasetConfig, make_dataset
 from lerobot_trajfm.robots.scene import surface_distance
 from lerobot_trajfm.robots.synthetic import frame_primitives, generate_episode
-from lerobot_trajfm.robots.transforms import apply_delta, pose_from_xyz_quat
+from lerobot_trajfm.geometry.poses import apply_delta, pose_from_xyz_quat
 
 BIN = Path(sys.executable).parent
 H, W, FRAMES = 48, 64, 24

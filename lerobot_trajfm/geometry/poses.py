@@ -69,5 +69,28 @@ def rotation_z(angle: float) -> np.ndarray:
     return Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
 
 
-__all__ = ["apply_delta", "delta_action", "invert", "look_at", "make_pose", "pose_from_xyz_quat", "rotation_z",
-           "xyz_quat_from_pose"]  # fmt: skip
+def rotation_y(angle: float) -> np.ndarray:
+    return Rotation.from_rotvec([0.0, angle, 0.0]).as_matrix()
+
+
+def rotation_about(axis, angle: float) -> np.ndarray:
+    """Rotation matrix of ``angle`` (rad) about the unit ``axis``."""
+    return Rotation.from_rotvec(np.asarray(axis, dtype=np.float64) * angle).as_matrix()
+
+
+def rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """URDF convention: R = Rz(yaw) Ry(pitch) Rx(roll) (scipy's extrinsic "xyz")."""
+    return Rotation.from_euler("xyz", [roll, pitch, yaw]).as_matrix()
+
+
+def rotvec_from_matrix(rotation: np.ndarray) -> np.ndarray:
+    """log(R) as a rotation vector (axis * angle, rad)."""
+    return Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_rotvec()
+
+
+def matrix_from_rotvec(rotvec) -> np.ndarray:
+    return Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
+
+
+__all__ = ["apply_delta", "delta_action", "invert", "look_at", "make_pose", "matrix_from_rotvec", "pose_from_xyz_quat",
+           "rotation_about", "rotation_y", "rotation_z", "rotvec_from_matrix", "rpy", "xyz_quat_from_pose"]  # fmt: skip

@@ -182,7 +182,7 @@ def check_features(emb: Embodiment, features: dict, fps: float, *, source: str |
 
 def camera_pose(calibration: dict, state: np.ndarray, state_names: tuple[str, ...], frame: dict | None = None) -> np.ndarray:
     """Camera-to-base pose (OpenCV axes) of one frame from a camera's calibration."""
-    from .transforms import pose_from_xyz_quat
+    from ..geometry.poses import pose_from_xyz_quat
 
     pose_key = calibration.get("pose_feature")
     if pose_key is not None and frame is not None and pose_key in frame:

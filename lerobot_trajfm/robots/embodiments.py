@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .kinematics import Chain, Joint
-from .transforms import look_at, rot_y, rot_z, rpy, transform
+from ..geometry.poses import look_at, make_pose, rpy, rotation_y, rotation_z, xyz_quat_from_pose
 
 ACTION_NAMES = (
     "ee_dx.vel", "ee_dy.vel", "ee_dz.vel", "ee_drx.vel", "ee_dry.vel", "ee_drz.vel", "gripper.pos",
@@ -118,8 +118,6 @@ class Embodiment:
 
     def state_vector(self, q_arm, dq_arm, opening: float, opening_rate: float, tool_pose: np.ndarray) -> np.ndarray:
         """The 21-d proprioception from arm joints, gripper opening in [0, 1] and the tool pose."""
-        from .transforms import xyz_quat_from_pose
-
         q, dq = list(q_arm), list(dq_arm)
         if self.gripper_joint:
             q.append(opening * self.gripper_joint_open)
@@ -130,7 +128,7 @@ class Embodiment:
 
 
 def _joint(name, xyz, rpy_angles, axis, lower, upper) -> Joint:
-    return Joint(name, transform(rpy(*rpy_angles), xyz), axis, lower, upper)
+    return Joint(name, make_pose(rpy(*rpy_angles), xyz), axis, lower, upper)
 
 
 _PI = np.pi
@@ -151,7 +149,7 @@ FRANKA_FR3 = Embodiment(
             _joint("joint_7", (0.088, 0, 0), (_PI / 2, 0, 0), (0, 0, 1), -3.0159, 3.0159),
         ),
         # flange (0.107 m along joint 7) -> Franka Hand (-45 deg about z) -> TCP (0.1034 m)
-        tool=transform(rot_z(-_PI / 4), (0, 0, 0.107)) @ transform(None, (0, 0, 0.1034)),
+        tool=make_pose(rotation_z(-_PI / 4), (0, 0, 0.107)) @ make_pose(None, (0, 0, 0.1034)),
         neutral=(0.0, -_PI / 4, 0.0, -3 * _PI / 4, 0.0, _PI / 2, _PI / 4),
     ),
     arm_joint_names=tuple(f"joint_{i}" for i in range(1, 8)),
@@ -185,7 +183,7 @@ SPOT = Embodiment(
             _joint("arm_wr1", (0.11745, 0, 0), (0, 0, 0), (1, 0, 0), -2.879, 2.879),
         ),
         # hand frame at the jaw centre; the tool z axis is the hand's approach (x) axis
-        tool=transform(rot_y(_PI / 2), (0.19557, 0, 0)),
+        tool=make_pose(rotation_y(_PI / 2), (0.19557, 0, 0)),
         neutral=(0.0, -0.9, 1.8, 0.0, 0.67, 0.0),
     ),
     arm_joint_names=("arm_sh0", "arm_sh1", "arm_el0", "arm_el1", "arm_wr0", "arm_wr1"),

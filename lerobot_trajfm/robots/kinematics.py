@@ -1,4 +1,4 @@
-"""Serial-chain forward kinematics and a damped-least-squares IK (numpy only).
+"""Serial-chain forward kinematics and a damped-least-squares IK (numpy + scipy rotations).
 
 Used by the synthetic dataset generator so that joint positions, joint velocities, the
 end-effector pose in the proprioception, the eye-in-hand camera pose and the delta actions
@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .transforms import axis_angle, rotvec_from_matrix
+from ..geometry.poses import rotation_about, rotvec_from_matrix
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,7 @@ class Chain:
             axes.append(pose[:3, :3] @ axis)
             origins.append(pose[:3, 3].copy())
             rot = np.eye(4)
-            rot[:3, :3] = axis_angle(axis, angle)
+            rot[:3, :3] = rotation_about(axis, angle)
             pose = pose @ rot
         return pose @ self.tool, np.array(axes), np.array(origins)
 

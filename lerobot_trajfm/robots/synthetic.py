@@ -24,7 +24,8 @@ import numpy as np
 
 from .embodiments import Embodiment
 from .scene import Primitive, render
-from .transforms import delta_action, invert, matrix_from_rotvec, rot_z, rotvec_from_matrix, transform
+from ..geometry.poses import delta_action, invert, make_pose, matrix_from_rotvec, rotvec_from_matrix
+from ..geometry.poses import rotation_z as rot_z
 
 COLOURS = {
     "red": (0.85, 0.15, 0.12),
@@ -89,7 +90,7 @@ def _sample_objects(emb: Embodiment, rng: np.random.Generator) -> list[dict]:
         if any(np.linalg.norm(xy - o["xy"]) < radius + o["radius"] + 0.03 for o in objects):
             continue
         yaw = float(rng.uniform(-np.pi / 2, np.pi / 2))
-        pose = transform(rot_z(yaw), (xy[0], xy[1], emb.table_height + half_height))
+        pose = make_pose(rot_z(yaw), (xy[0], xy[1], emb.table_height + half_height))
         objects.append(
             {"kind": kind, "size": size, "radius": radius, "half_height": half_height, "xy": xy,
              "yaw": yaw, "pose": pose, "colour": str(colours[len(objects)])}
@@ -102,11 +103,11 @@ def _gripper_parts(emb: Embodiment, tool_pose: np.ndarray, opening: float, *, pa
     parts = []
     gap = float(np.clip(opening, 0.0, 1.0)) * emb.finger_gap
     for sign in (1.0, -1.0):
-        finger = transform(None, (0.0, sign * (gap / 2 + 0.009), -0.025))
+        finger = make_pose(None, (0.0, sign * (gap / 2 + 0.009), -0.025))
         parts.append(Primitive("box", tool_pose @ finger, (0.01, 0.009, 0.025), (0.36, 0.36, 0.40), name="finger"))
     if palm:
         half_y = emb.finger_gap / 2 + 0.04
-        parts.append(Primitive("box", tool_pose @ transform(None, (0.0, 0.0, -0.08)), (0.025, half_y, 0.03),
+        parts.append(Primitive("box", tool_pose @ make_pose(None, (0.0, 0.0, -0.08)), (0.025, half_y, 0.03),
                                (0.22, 0.22, 0.25), name="palm"))  # fmt: skip
     return parts
 
@@ -122,7 +123,7 @@ def _segment(pose_a: np.ndarray, pose_b: np.ndarray, frames: int) -> list[np.nda
     for k in range(1, frames + 1):
         s = _min_jerk(np.array(k / frames))
         rotation = matrix_from_rotvec(s * dr) @ pose_a[:3, :3]
-        out.append(transform(rotation, pose_a[:3, 3] + s * (pose_b[:3, 3] - pose_a[:3, 3])))
+        out.append(make_pose(rotation, pose_a[:3, 3] + s * (pose_b[:3, 3] - pose_a[:3, 3])))
     return out
 
 
@@ -149,13 +150,13 @@ def plan_waypoints(emb: Embodiment, rng: np.random.Generator, target: dict) -> l
         grasp_yaw = float(rng.uniform(-0.3, 0.3))
     start_yaw = float(rng.uniform(-0.35, 0.35))
     tilt = matrix_from_rotvec((rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), 0.0))  # starts slightly tilted
-    start = transform(tilt @ rot_z(start_yaw) @ down, (ox + rng.uniform(-0.06, 0.06), oy + rng.uniform(-0.06, 0.06),
+    start = make_pose(tilt @ rot_z(start_yaw) @ down, (ox + rng.uniform(-0.06, 0.06), oy + rng.uniform(-0.06, 0.06),
                                                  emb.table_height + rng.uniform(0.16, 0.20)))  # fmt: skip
     grasp_rotation = rot_z(grasp_yaw) @ down
-    pre = transform(grasp_rotation, (ox, oy, top + 0.06))
+    pre = make_pose(grasp_rotation, (ox, oy, top + 0.06))
     grasp_z = max(top - 0.025, emb.table_height + 0.012)
-    grasp = transform(grasp_rotation, (ox, oy, grasp_z))
-    lift = transform(grasp_rotation, (ox, oy, emb.table_height + 0.16))
+    grasp = make_pose(grasp_rotation, (ox, oy, grasp_z))
+    lift = make_pose(grasp_rotation, (ox, oy, emb.table_height + 0.16))
     return [start, pre, grasp, lift]
 
 
@@ -255,7 +256,7 @@ def frame_primitives(
 ) -> list[Primitive]:
     """What one camera sees at one frame: table, objects, fingers (and the palm, except from the
     camera mounted on it)."""
-    table = Primitive("plane", transform(None, (0.0, 0.0, emb.table_height)), (), TABLE_COLOUR, name="table", checker=0.05)
+    table = Primitive("plane", make_pose(None, (0.0, 0.0, emb.table_height)), (), TABLE_COLOUR, name="table", checker=0.05)
     world = [table]
     for obj, pose in zip(objects, object_poses, strict=True):
         world.append(Primitive(obj["kind"], pose, tuple(obj["size"]), COLOURS[obj["colour"]], name=f"{obj['colour']} {obj['kind']}"))
