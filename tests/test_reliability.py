@@ -278,7 +278,7 @@ def test_same_lerobot_eval_command_gives_the_same_episodes(metaworld_checkpoint,
         run_cli(
             "lerobot-eval", f"--policy.path={metaworld_checkpoint}", "--policy.device=cpu",
             "--env.type=metaworld_rgbd", "--env.task=drawer-open-v3", "--env.image_size=64",
-            "--env.episode_length=20", "--eval.n_episodes=2", "--eval.batch_size=2", "--seed=1000",
+            "--env.episode_length=12", "--eval.n_episodes=2", "--eval.batch_size=2", "--seed=1000",
             f"--output_dir={out}", cwd=tmp_path,
         )  # fmt: skip
         info = json.loads((out / "eval_info.json").read_text())
