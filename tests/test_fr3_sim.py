@@ -19,7 +19,9 @@ from lerobot_trajfm.sim.expert import run_expert
 from lerobot_trajfm.sim.fr3_kitchen import FR3KitchenSim, sample_task
 
 BIN = Path(sys.executable).parent
-EXPERT_SEEDS = (0, 3, 8)  # seeds the expert solves (see docs/robots.md for its rate over 50 seeds)
+EXPERT_SEEDS = (0, 2, 8)  # fixed seeds (docs/fr3_expert_50_seeds.json has its rate over 50 seeds)
+MAX_TRANSLATION_CHANGE = 0.005  # m/step per step
+MAX_ROTATION_CHANGE = 0.03  # rad/step per step
 
 
 @pytest.fixture(scope="module")
@@ -53,44 +55,72 @@ def test_task_randomisation_is_seeded_and_wide():
 
 
 @pytest.mark.parametrize("seed", EXPERT_SEEDS)
-def test_expert_solves_both_phases(sim, seed):
+def test_expert_solves_both_phases_smoothly(sim, seed):
     result = run_expert(sim, seed)
-    assert result["s1"] and result["success"], result
+    assert result["s1"] and result["success"], {k: v for k, v in result.items() if k != "actions"}
     assert result["s1_step"] < result["s2_step"]
-    assert np.abs(result["actions"][:, :3]).max() <= 0.05 and np.abs(result["actions"][:, 3:6]).max() <= 0.25
+    actions = result["actions"]
+    assert np.abs(actions[:, :3]).max() <= 0.05 and np.abs(actions[:, 3:6]).max() <= 0.25
+    # smooth: minimum-jerk segments, no jumps between waypoints (the action changes by at most a
+    # few mm / hundredths of a rad from one step to the next; only the gripper command switches)
+    change = np.abs(np.diff(actions, axis=0))
+    assert change[:, :3].max() < MAX_TRANSLATION_CHANGE and change[:, 3:6].max() < MAX_ROTATION_CHANGE, change.max(0)
 
 
-@pytest.mark.parametrize("camera", ["agentview", pytest.param("eye_in_hand", marks=pytest.mark.xfail(
-    reason="~16 % of the hand camera's rays disagree with mj_ray (its own hand/finger meshes); open", strict=False))])
+@pytest.mark.parametrize("camera", ["agentview", "eye_in_hand"])
 def test_every_cloud_point_lies_on_a_mujoco_surface(sim, camera):
-    """Depth back-projected with the calibration hits what mj_ray from the camera centre hits
-    (within 2 mm + 1 % of the range: the depth buffer's quantisation; <= 3 % of the points, on
-    depth edges between two surfaces, may miss). The hand camera's points
-    on its own fingers (< 0.15 m) are left out: mj_ray from inside the hand passes through the
-    finger meshes that the renderer draws."""
+    """Depth back-projected with the calibration hits what mj_ray from the camera centre hits:
+    the same geom (by the renderer's segmentation) within 2 mm + 1 % of the range (the depth
+    buffer's quantisation). Misses are allowed only on segmentation edges (a pixel between two
+    surfaces) and there at most 3 % of the points. Glass (the microwave door's window) is not
+    drawn into the depth buffer, so the rays pass through it.
+
+    The hand camera used to disagree on ~16 % of its points: the kitchen's near clipping plane
+    (6.7 cm) cut the fingers away at the image's edges, so the depth showed the scene behind
+    them, and the kitchen drew the TCP site (a 1 cm sphere between the fingers) into the
+    images; scene.py fixes both."""
     sim.reset(0)
     for _ in range(30):
         sim.step(np.array([0.005, 0.005, -0.004, 0, 0, 0, 0.0]))
     base = sim.base_pose()
     geomgroup = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)  # the rendered (visual) groups
     geomid = np.zeros(1, dtype=np.int32)
-    for camera in (camera,):
-        _, depth = sim.render_rgbd(camera)
-        pose = base @ sim.camera_pose(camera)
-        points = transform_points(backproject(depth, sim.intrinsics(camera), depth > 0), pose)
-        assert len(points) > 0.3 * depth.size
-        origin = pose[:3, 3]
-        checked, bad = 0, 0
-        for p in points[:: max(1, len(points) // 400)]:
-            direction = p - origin
-            dist = np.linalg.norm(direction)
-            if camera == "eye_in_hand" and dist < 0.15:
-                continue
-            hit = mujoco.mj_ray(sim.model, sim.data, origin, direction / dist, geomgroup, 1, -1, geomid)
-            bad += not abs(hit - dist) < 2e-3 + 0.01 * dist
-            checked += 1
-        # a few pixels on depth edges (between two surfaces) are allowed
-        assert checked > 100 and bad <= 0.03 * checked, (camera, bad, checked)
+    m = sim.model
+    # transparent geoms (the microwave door's glass, alpha 0.25) are not drawn into the depth buffer
+    alpha = np.where(m.geom_matid >= 0, m.mat_rgba[np.maximum(m.geom_matid, 0), 3], m.geom_rgba[:, 3])
+    glass = set(np.flatnonzero(alpha < 1.0).tolist())
+    _, depth = sim.render_rgbd(camera)
+    seg = sim.render_segmentation(camera)
+    pose = base @ sim.camera_pose(camera)
+    mask = depth > 0
+    points = transform_points(backproject(depth, sim.intrinsics(camera), mask), pose)
+    rows, cols = np.nonzero(mask)
+    assert len(points) == len(rows) > 0.3 * depth.size
+    pad = np.pad(seg, 1, mode="edge")
+    edge = np.zeros(seg.shape, dtype=bool)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            edge |= pad[1 + dr : 1 + dr + seg.shape[0], 1 + dc : 1 + dc + seg.shape[1]] != seg
+    origin = pose[:3, 3]
+    checked = misses = 0
+    for i in range(0, len(points), max(1, len(points) // 600)):
+        r, c = rows[i], cols[i]
+        direction = points[i] - origin
+        dist = np.linalg.norm(direction)
+        unit = direction / dist
+        hit = mujoco.mj_ray(m, sim.data, origin, unit, geomgroup, 1, -1, geomid)
+        travelled = 0.0
+        while hit >= 0 and geomid[0] in glass:  # the depth renderer sees through glass, as a RealSense does
+            travelled += hit + 1e-5
+            hit = mujoco.mj_ray(m, sim.data, origin + travelled * unit, unit, geomgroup, 1, -1, geomid)
+        hit = hit + travelled if hit >= 0 else hit
+        ok = abs(hit - dist) < 2e-3 + 0.01 * dist and geomid[0] == seg[r, c]
+        if not ok:
+            assert edge[r, c], (camera, (r, c), dist, hit, int(geomid[0]), int(seg[r, c]))
+            misses += 1
+        checked += 1
+    print(f"\n{camera}: {checked} points checked, {misses} misses on depth edges")
+    assert checked > 200 and misses <= 0.03 * checked, (camera, misses, checked)
 
 
 def test_same_seed_same_episode():
@@ -166,6 +196,35 @@ def checkpoint(tmp_path_factory):
             f"--dataset.root={tmp / 'pc'}", f"--output_dir={tmp / 'train'}", "--steps=2", "--batch_size=4",
             "--save_freq=2", "--num_workers=0", "--seed=0", cwd=tmp)  # fmt: skip
     return tmp, tmp / "train" / "checkpoints" / "last" / "pretrained_model"
+
+
+def test_same_seed_gives_byte_identical_recorded_demos(checkpoint):
+    """Recording seed 0 again gives the same dataset, file for file and byte for byte: videos,
+    metadata, stats, episode index. Two exceptions, neither of them data: the recording summary
+    names its --root, and the frame parquet's footer carries Hugging Face datasets' random
+    ``fingerprint``; that file must have identical columns and schema, and identical footer
+    metadata once the fingerprint is blanked."""
+    import re
+
+    import pyarrow.parquet as pq
+
+    tmp, _ = checkpoint
+    run_cli("lerobot-trajfm-record-fr3-kitchen", "--num_episodes=1", f"--root={tmp / 'rgbd_again'}", "--seed=0", cwd=tmp)
+    a, b = tmp / "rgbd", tmp / "rgbd_again"
+    files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert files_a == files_b and len(files_a) > 5
+    for rel in files_a:
+        da, db = (a / rel).read_bytes(), (b / rel).read_bytes()
+        if rel.name == "trajfm_recording.json":
+            da, db = da.replace(str(a).encode(), b"ROOT"), db.replace(str(b).encode(), b"ROOT")
+        if da != db and rel.parts[0] == "data" and rel.suffix == ".parquet":
+            ta, tb = pq.read_table(a / rel), pq.read_table(b / rel)
+            assert ta.schema.remove_metadata() == tb.schema.remove_metadata() and ta.equals(tb), rel
+            blank = [re.sub(rb'"fingerprint": "[0-9a-f]+"', b"", t.schema.metadata[b"huggingface"]) for t in (ta, tb)]
+            assert blank[0] == blank[1], rel
+            continue
+        assert da == db, f"{rel} differs between two recordings of seed 0"
 
 
 def test_lerobot_eval_on_fr3_kitchen_rgbd(checkpoint):

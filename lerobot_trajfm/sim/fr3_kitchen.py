@@ -360,6 +360,20 @@ class FR3KitchenSim:
         depth = np.where((depth >= mount.min_depth) & (depth <= mount.max_depth), depth, 0.0).astype(np.float32)
         return np.ascontiguousarray(rgb), depth
 
+    def render_segmentation(self, camera: str) -> np.ndarray:
+        """(H, W) int32: the geom id each pixel of ``camera`` shows (-1: none), e.g. to tell the
+        robot's own hand and fingers from the scene in the eye-in-hand view."""
+        if self._renderer is None:
+            raise RuntimeError("this simulation was made with render=False")
+        r = self._renderer
+        r.enable_segmentation_rendering()
+        try:
+            r.update_scene(self.data, camera=camera)
+            seg = r.render()
+        finally:
+            r.disable_segmentation_rendering()
+        return np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1).astype(np.int32)
+
     def render_view(self, camera: str, height: int, width: int) -> np.ndarray:
         """A colour frame at another size (videos)."""
         key = (height, width)

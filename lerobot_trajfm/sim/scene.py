@@ -207,6 +207,13 @@ def build_spec(cameras: tuple[CameraMount, ...] = KITCHEN_CAMERAS, *, fast_rende
     spec.body(BASE_BODY).parent.pos = ROBOT_MOUNT
     # The site's orientation is given as euler angles in the MJCF; read it before compiling.
     tcp_in_hand = _site_in_body(spec, TCP_SITE)
+    # The kitchen draws the TCP site (a 1 cm grey sphere between the fingers, group 0) - a marker
+    # that no real camera sees; hide it like the kitchen's other sites (group 3).
+    spec.site(TCP_SITE).group = 3
+    # The kitchen's near clipping plane is 0.01 x its extent = 6.7 cm: the fingers, 6-7 cm in
+    # front of the hand camera at the image's edges, were clipped away and the depth showed the
+    # scene behind them. 0.001 x extent = 7 mm; closer than the sensor's range reads 0 anyway.
+    spec.visual.map.znear = 0.001
     _mount_cameras(spec, cameras, tcp_in_hand)
     if fast_render:
         spec.visual.quality.shadowsize = 0
