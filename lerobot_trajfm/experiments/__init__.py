@@ -1,0 +1,2 @@
+"""Experiments: the resumable grid harness (:mod:`.harness`), its report (:mod:`.report`) and
+their interval arithmetic (:mod:`.stats`)."""

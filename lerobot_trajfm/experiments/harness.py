@@ -1,0 +1,328 @@
+"""A resumable experiment harness: grids of (task x method x training seed) cells, each one a
+real ``lerobot-train`` + ``lerobot-eval``, written as one JSON per finished cell.
+
+    lerobot-trajfm-experiment --grid=smoke                    # a 2-cell sanity grid (minutes)
+    lerobot-trajfm-experiment --grid=metaworld_cpu            # assembly / bin-picking / drawer-open
+    lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu     # the two-phase FR3 kitchen task
+    lerobot-trajfm-experiment --grid=metaworld_cpu --preset=paper --device=cuda --steps=20000
+
+How it accumulates: a cell's result lands in ``<results_dir>/<cell>.json`` only when its
+training and evaluation both finished (written to a temporary file and renamed), so a grid can be
+interrupted, resumed, and split across runs and machines: finished cells are skipped, an
+interrupted cell leaves no JSON and is redone (its half-written training directory is removed
+first). Demos and clouds are recorded once per task into ``<work_dir>/data``; cells whose training
+flags are identical (a method and its inference-only ablations, e.g. Euler at eval) share one
+training run. Checkpoints stay in ``work_dir`` (outside git); commit only ``results_dir``.
+
+What is evaluated is fixed before looking: the last checkpoint, on evaluation seeds
+``eval_seed, eval_seed + 1, ...`` (lerobot-eval seeds episode i with ``--seed`` + i), distinct from
+the demos' seeds; every method of a grid gets the same demos, training steps and evaluation seeds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import draccus
+
+logger = logging.getLogger(__name__)
+
+# method name -> (lerobot-train flags, lerobot-eval flags). Ablations of section VI-D.
+METHODS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "trajfm": ((), ()),
+    "consistency_fm": (("--policy.objective=consistency_fm",), ()),
+    "ddpm": (("--policy.objective=ddpm",), ()),
+    "no_multistep": (("--policy.lambda_multistep=0",), ()),
+    "no_vel": (("--policy.lambda_vel=0",), ()),
+    "shared_pointnet": (("--policy.share_point_encoders=true",), ()),
+    # Euler inference of the full model: at RK4-30's step count, and at its NFE budget (120).
+    "euler_same_steps": ((), ("--policy.solver=euler", "--policy.num_inference_steps=30")),
+    "euler_same_nfe": ((), ("--policy.solver=euler", "--policy.num_inference_steps=120")),
+}
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """A grid: tasks x methods x training seeds, and the budget every cell gets."""
+
+    tasks: tuple[str, ...]
+    methods: tuple[str, ...]
+    seeds: tuple[int, ...]
+    num_demos: int = 10
+    demo_seed: int = 0
+    num_points: int = 256
+    steps: int = 800
+    batch_size: int = 32
+    preset: str = "cpu"
+    aux_batch_fraction: float = 0.25
+    eval_episodes: int = 50
+    eval_seed: int = 100_000
+    eval_batch_size: int = 10
+    extra_train_args: tuple[str, ...] = ()
+    extra_eval_args: tuple[str, ...] = ()
+    ablations: tuple[str, ...] = ()  # methods run at the first seed only
+    ablation_eval_episodes: int = 20
+
+
+GRIDS: dict[str, GridSpec] = {
+    # Two tiny cells: checks the machinery end to end, says nothing about the methods.
+    "smoke": GridSpec(
+        tasks=("drawer-open-v3",), methods=("trajfm", "consistency_fm"), seeds=(0,), num_demos=2,
+        num_points=64, steps=4, batch_size=4, eval_episodes=2, eval_batch_size=2,
+        extra_train_args=("--policy.down_dims=[32,64]", "--policy.num_inference_steps=2"),
+        extra_eval_args=("--env.episode_length=20",),
+    ),  # fmt: skip
+    "metaworld_cpu": GridSpec(
+        tasks=("assembly-v3", "bin-picking-v3", "drawer-open-v3"), methods=("trajfm", "consistency_fm", "ddpm"),
+        seeds=(0, 1, 2),
+    ),  # fmt: skip
+    "fr3_long_horizon_cpu": GridSpec(
+        tasks=("microwave-kettle",), methods=("trajfm", "consistency_fm", "ddpm"), seeds=(0, 1, 2),
+        ablations=("no_multistep", "no_vel", "euler_same_steps", "euler_same_nfe", "shared_pointnet"),
+    ),  # fmt: skip
+}
+
+
+@dataclass(frozen=True)
+class Cell:
+    task: str
+    method: str
+    seed: int
+    eval_episodes: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.task}__{self.method}__seed{self.seed}"
+
+
+@dataclass
+class ExperimentConfig:
+    grid: str = "smoke"
+    results_dir: Path | None = None  # default docs/results/<grid>
+    work_dir: Path | None = None  # default outputs/experiments/<grid> (checkpoints, datasets)
+    cells: list[str] = field(default_factory=list)  # run only these cell names (default: all)
+    # Overrides of the grid's budget (None: the grid's value); results record what ran.
+    steps: int | None = None
+    batch_size: int | None = None
+    preset: str | None = None
+    eval_episodes: int | None = None
+    device: str = "cpu"
+    dry_run: bool = False  # list the cells and whether they are finished, run nothing
+
+
+def grid_cells(spec: GridSpec) -> list[Cell]:
+    unknown = [m for m in (*spec.methods, *spec.ablations) if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown methods {unknown}; known: {sorted(METHODS)}")
+    cells = [Cell(t, m, s, spec.eval_episodes) for t in spec.tasks for m in spec.methods for s in spec.seeds]
+    cells += [Cell(t, m, spec.seeds[0], spec.ablation_eval_episodes) for t in spec.tasks for m in spec.ablations]
+    return cells
+
+
+def _bin(name: str) -> str:
+    path = Path(sys.executable).parent / name
+    return str(path) if path.exists() else name
+
+
+def _env() -> dict:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "PYTHONUNBUFFERED": "1"}
+    env.setdefault("MUJOCO_GL", "egl")
+    return env
+
+
+def _run(cmd: list[str], log: Path) -> float:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    logger.info("$ %s", " ".join(cmd))
+    start = time.perf_counter()
+    with open(log, "w") as out:
+        proc = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, env=_env())
+    if proc.returncode != 0:
+        tail = log.read_text()[-3000:]
+        raise RuntimeError(f"{Path(cmd[0]).name} failed (exit {proc.returncode}); log {log}:\n{tail}")
+    return time.perf_counter() - start
+
+
+def prepare_data(spec: GridSpec, task: str, work: Path) -> tuple[Path, dict]:
+    """Demos and clouds of ``task``, once per grid work dir (atomic: the writers move into place)."""
+    from ..scripts.main_job import FR3_KITCHEN_CROP_MAX, FR3_KITCHEN_CROP_MIN, is_fr3_kitchen_task
+
+    data = work / "data" / task
+    demos, clouds = data / "demos_rgbd", data / "demos_pointclouds"
+    times = {}
+    fr3 = is_fr3_kitchen_task(task)
+    if not demos.exists():
+        recorder = "lerobot-trajfm-record-fr3-kitchen" if fr3 else "lerobot-trajfm-record-metaworld"
+        times["record_s"] = _run(
+            [_bin(recorder), f"--task={task}", f"--num_episodes={spec.num_demos}", f"--root={demos}",
+             f"--seed={spec.demo_seed}"], data / "record.log",
+        )  # fmt: skip
+    if not clouds.exists():
+        if fr3:
+            crop_min, crop_max = FR3_KITCHEN_CROP_MIN, FR3_KITCHEN_CROP_MAX
+        else:
+            from ..envs.metaworld_rgbd import WORKSPACE_CROP_MAX as crop_max, WORKSPACE_CROP_MIN as crop_min
+        times["build_point_clouds_s"] = _run(
+            [_bin("lerobot-trajfm-build-point-clouds"), f"--root={demos}", f"--output_root={clouds}",
+             f"--num_points={spec.num_points}", f"--crop_min=[{','.join(map(str, crop_min))}]",
+             f"--crop_max=[{','.join(map(str, crop_max))}]"], data / "build_point_clouds.log",
+        )  # fmt: skip
+    return clouds, times
+
+
+def _train_key(spec: GridSpec, cell: Cell) -> str:
+    flags = (*METHODS[cell.method][0], *spec.extra_train_args, spec.preset, spec.steps, spec.batch_size,
+             spec.aux_batch_fraction, spec.num_points)  # fmt: skip
+    return hashlib.sha256(json.dumps([str(f) for f in flags]).encode()).hexdigest()[:10]
+
+
+def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> tuple[Path, float | None, list[str]]:
+    """Train (or reuse a finished training with identical flags); returns the checkpoint."""
+    out = work / "train" / cell.task / f"{_train_key(spec, cell)}_seed{cell.seed}"
+    done = out / "trajfm_train_done.json"
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    cmd = [
+        _bin("lerobot-train"), "--policy.type=trajfm", f"--policy.preset={spec.preset}", f"--policy.device={device}",
+        f"--policy.aux_batch_fraction={spec.aux_batch_fraction}", "--policy.push_to_hub=false",
+        "--policy.scheduler_warmup_steps=50", f"--dataset.repo_id=local/{cell.task}_pointclouds",
+        f"--dataset.root={clouds}", f"--output_dir={out}", f"--steps={spec.steps}", f"--batch_size={spec.batch_size}",
+        f"--save_freq={spec.steps}", f"--log_freq={max(1, spec.steps // 20)}", "--num_workers=0", f"--seed={cell.seed}",
+        *METHODS[cell.method][0], *spec.extra_train_args,
+    ]  # fmt: skip
+    if done.exists() and checkpoint.exists():
+        return checkpoint, None, cmd  # shared with an earlier cell
+    if out.exists():
+        shutil.rmtree(out)  # an interrupted training: start it again
+    seconds = _run(cmd, work / "logs" / f"{cell.name}_train.log")
+    done.write_text(json.dumps({"seconds": seconds, "command": cmd}))
+    return checkpoint, seconds, cmd
+
+
+def evaluate(spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: str) -> tuple[dict, float, list[str]]:
+    from ..scripts.main_job import is_fr3_kitchen_task
+
+    out = work / "eval" / cell.name
+    if out.exists():
+        shutil.rmtree(out)
+    fr3 = is_fr3_kitchen_task(cell.task)
+    env_args = ["--env.type=fr3_kitchen_rgbd" if fr3 else "--env.type=metaworld_rgbd", f"--env.task={cell.task}"]
+    cmd = [
+        _bin("lerobot-eval"), f"--policy.path={checkpoint}", f"--policy.device={device}", *env_args,
+        f"--eval.n_episodes={cell.eval_episodes}", f"--eval.batch_size={min(spec.eval_batch_size, cell.eval_episodes)}",
+        "--eval.use_async_envs=false", f"--seed={spec.eval_seed}", f"--output_dir={out}",
+        *METHODS[cell.method][1], *spec.extra_eval_args,
+    ]  # fmt: skip
+    seconds = _run(cmd, work / "logs" / f"{cell.name}_eval.log")
+    info = json.loads((out / "eval_info.json").read_text())
+    episodes = []
+    for task in info["per_task"]:
+        m = task["metrics"]
+        for sum_r, max_r, success in zip(m["sum_rewards"], m["max_rewards"], m["successes"], strict=True):
+            row = {"seed": spec.eval_seed + len(episodes), "sum_reward": float(sum_r),
+                   "max_reward": float(max_r), "success": bool(success)}  # fmt: skip
+            if fr3:  # the env's reward is phase progress: 0.5 once S1 is reached
+                row["s1_success"] = float(max_r) >= 0.5
+            episodes.append(row)
+    return {"episodes": episodes, "overall": info["overall"]}, seconds, cmd
+
+
+def _git_commit() -> str | None:
+    try:
+        root = Path(__file__).resolve().parents[2]
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True).stdout.strip()
+        return out.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def _versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for name in ("torch", "lerobot", "lerobot_policy_trajfm", "mujoco", "metaworld", "gymnasium_robotics", "mink"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            pass
+    return out
+
+
+def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str) -> dict:
+    from ..scripts.benchmark import machine
+
+    clouds, data_times = prepare_data(spec, cell.task, work)
+    checkpoint, train_s, train_cmd = train(spec, cell, clouds, work, device)
+    evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device)
+    result = {
+        "cell": asdict(cell) | {"name": cell.name},
+        "grid": asdict(spec),
+        "device": device,
+        "git_commit": _git_commit(),
+        "machine": machine(),
+        "versions": _versions(),
+        "wall_clock_s": {**data_times, "train_s": train_s, "eval_s": eval_s},
+        "train_shared_with_earlier_cell": train_s is None,
+        "commands": {"train": train_cmd, "eval": eval_cmd},
+        "checkpoint_evaluated": "last",
+        **evaluation,
+    }
+    results.mkdir(parents=True, exist_ok=True)
+    tmp = results / f".{cell.name}.json.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, results / f"{cell.name}.json")  # only now does the cell look finished
+    return result
+
+
+def run(cfg: ExperimentConfig) -> dict[str, str]:
+    if cfg.grid not in GRIDS:
+        raise ValueError(f"unknown --grid={cfg.grid!r}; choose one of {sorted(GRIDS)}")
+    spec = GRIDS[cfg.grid]
+    overrides = {k: v for k, v in (("steps", cfg.steps), ("batch_size", cfg.batch_size), ("preset", cfg.preset),
+                                  ("eval_episodes", cfg.eval_episodes)) if v is not None}  # fmt: skip
+    spec = replace(spec, **overrides)
+    results = Path(cfg.results_dir or f"docs/results/{cfg.grid}")
+    work = Path(cfg.work_dir or f"outputs/experiments/{cfg.grid}")
+    cells = grid_cells(spec)
+    if cfg.cells:
+        names = {c.name for c in cells}
+        unknown = [n for n in cfg.cells if n not in names]
+        if unknown:
+            raise ValueError(f"unknown --cells {unknown}; this grid has {sorted(names)}")
+        cells = [c for c in cells if c.name in cfg.cells]
+    status = {}
+    for i, cell in enumerate(cells, 1):
+        if (results / f"{cell.name}.json").exists():
+            status[cell.name] = "finished earlier"
+            logger.info("[%d/%d] %s: finished earlier, skipped", i, len(cells), cell.name)
+            continue
+        if cfg.dry_run:
+            status[cell.name] = "to do"
+            continue
+        logger.info("[%d/%d] %s ...", i, len(cells), cell.name)
+        result = run_cell(spec, cell, results, work, cfg.device)
+        successes = sum(e["success"] for e in result["episodes"])
+        logger.info("[%d/%d] %s: %d/%d successes", i, len(cells), cell.name, successes, len(result["episodes"]))
+        status[cell.name] = "ran"
+    print("\n".join(f"{name}: {state}" for name, state in status.items()))
+    return status
+
+
+def main() -> None:
+    from lerobot.utils.utils import init_logging
+
+    init_logging()
+    run(draccus.parse(ExperimentConfig))
+
+
+if __name__ == "__main__":
+    main()
