@@ -15,7 +15,7 @@ BIN=.venv/bin
 OUT=${OUT:-outputs/sim_table}
 TASKS=${TASKS:-"drawer-open-v3 assembly-v3 bin-picking-v3"}
 METHODS=${METHODS:-"ddpm consistency_fm trajfm"}
-ABLATIONS=${ABLATIONS:-"no_multistep no_vel euler shared_pointnet"}
+ABLATIONS=${ABLATIONS:-"no_multistep no_vel euler merged_cloud"}
 ABLATION_TASK=${ABLATION_TASK:-assembly-v3}
 DEMOS=${DEMOS:-10}; POINTS=${POINTS:-512}; STEPS=${STEPS:-20000}; BATCH=${BATCH:-64}
 EPISODES=${EPISODES:-50}; DEVICE=${DEVICE:-cuda}; PRESET=${PRESET:-paper}; SEED=${SEED:-1000}
@@ -52,6 +52,7 @@ for ablation in $ABLATIONS; do
     no_multistep)    train_eval "$ablation" "$ABLATION_TASK" "--policy.lambda_multistep=0" "" ;;
     no_vel)          train_eval "$ablation" "$ABLATION_TASK" "--policy.lambda_vel=0" "" ;;
     shared_pointnet) train_eval "$ablation" "$ABLATION_TASK" "--policy.share_point_encoders=true" "" ;;
+    merged_cloud)    train_eval "$ablation" "$ABLATION_TASK" "--policy.merge_point_clouds=true" "" ;;
     euler)           # the full model's checkpoint, integrated with Euler instead of RK4
       mkdir -p "$OUT/$ABLATION_TASK/euler/train/checkpoints/last"
       ln -sfn "$(realpath "$OUT/$ABLATION_TASK/trajfm/train/checkpoints/last/pretrained_model")" \

@@ -39,6 +39,23 @@ def test_shared_point_encoder_ablation():
         DualViewObservationEncoder({"agent": 3, "eye": 6}, state_dim=5, share_point_encoders=True)
 
 
+def test_merged_cloud_ablation_is_one_pointnet_over_the_union_of_the_views():
+    """The paper's "single encoder from a merged cloud": exchanging points between the views
+    (same common frame) leaves the condition unchanged, unlike the dual-view encoder."""
+    torch.manual_seed(0)
+    enc = DualViewObservationEncoder({"agent": 3, "eye": 3}, state_dim=2, merge_point_clouds=True)
+    assert enc.feature_dim == 64 + 64 and list(enc.point_encoders) == ["shared"]
+    a, e, s = torch.randn(2, 1, 40, 3), torch.randn(2, 1, 30, 3), torch.randn(2, 1, 2)
+    union = torch.cat([a, e], dim=-2)
+    swapped = {"agent": union[..., 10:50, :], "eye": torch.cat([union[..., :10, :], union[..., 50:, :]], dim=-2)}
+    c = enc({"agent": a, "eye": e}, s)
+    assert c.shape == (2, 128) and torch.allclose(c, enc(swapped, s))
+    dual = DualViewObservationEncoder({"agent": 3, "eye": 3}, state_dim=2)
+    assert not torch.allclose(dual({"agent": a, "eye": e}, s), dual(swapped, s))
+    with pytest.raises(ValueError, match="two different ablations"):
+        DualViewObservationEncoder({"agent": 3, "eye": 3}, state_dim=2, merge_point_clouds=True, share_point_encoders=True)
+
+
 def test_each_view_changes_the_condition():
     torch.manual_seed(0)
     enc = DualViewObservationEncoder({"agent": 3, "eye": 3}, state_dim=2)

@@ -4,8 +4,11 @@
   each followed by LayerNorm + ReLU, max-pool over points, then Linear 256->64 + LayerNorm.
 - :class:`StateEncoder`: proprioception MLP s -> 64.
 - :class:`DualViewObservationEncoder`: one PointNet per camera (identical architecture,
-  separate weights; or one shared by all views for the ablation), concatenated with the
-  state feature: c = [f_a; f_e; f_s] (192-d for two cameras), for each of the n_obs steps.
+  separate weights), concatenated with the state feature: c = [f_a; f_e; f_s] (192-d for two
+  cameras), for each of the n_obs steps. Two ablations: ``share_point_encoders`` (one PointNet
+  applied to each view separately, C keeps its size) and ``merge_point_clouds`` (the paper's
+  "single encoder from a merged cloud": the views' clouds, already in one common frame, are
+  concatenated into one cloud for one PointNet, c = [f_merged; f_s], 128-d).
 """
 
 from __future__ import annotations
@@ -70,8 +73,11 @@ class DualViewObservationEncoder(nn.Module):
         cloud_channels: camera name -> channels per point (3 for xyz, 6 for xyz+rgb), in the
             order their features are concatenated.
         state_dim: size of the proprioceptive state.
-        share_point_encoders: one PointNet for all views (the paper's "w/o dual-view" ablation)
-            instead of one per view. Each view is still encoded separately, so C keeps its size.
+        share_point_encoders: one PointNet for all views instead of one per view. Each view is
+            still encoded separately, so C keeps its size.
+        merge_point_clouds: the paper's "w/o dual-view" ablation (section VI-D): concatenate all
+            views' points into one cloud (they share the base/world frame) and encode it with one
+            PointNet; C then has one point feature instead of one per view.
     """
 
     def __init__(
@@ -83,17 +89,22 @@ class DualViewObservationEncoder(nn.Module):
         state_feature_dim: int = 64,
         pointnet_hidden_dims: Sequence[int] = (64, 128, 256),
         share_point_encoders: bool = False,
+        merge_point_clouds: bool = False,
     ):
         super().__init__()
         if not cloud_channels:
             raise ValueError("DualViewObservationEncoder needs at least one point cloud")
+        if share_point_encoders and merge_point_clouds:
+            raise ValueError("share_point_encoders and merge_point_clouds are two different ablations; choose one")
         self.cameras = list(cloud_channels)
-        self.share_point_encoders = share_point_encoders
-        if share_point_encoders:
+        self.share_point_encoders = share_point_encoders or merge_point_clouds
+        self.merge_point_clouds = merge_point_clouds
+        if self.share_point_encoders:
             channels = set(cloud_channels.values())
             if len(channels) != 1:
                 raise ValueError(
-                    f"share_point_encoders=True needs the same channels for every cloud, got {cloud_channels}"
+                    "share_point_encoders / merge_point_clouds need the same channels for every cloud, got "
+                    f"{cloud_channels}"
                 )
             shared = PointNetEncoder(channels.pop(), point_feature_dim, pointnet_hidden_dims)
             self.point_encoders = nn.ModuleDict({"shared": shared})
@@ -105,14 +116,19 @@ class DualViewObservationEncoder(nn.Module):
                 }
             )
         self.state_encoder = StateEncoder(state_dim, state_feature_dim)
-        self.feature_dim = point_feature_dim * len(self.cameras) + state_feature_dim
+        views = 1 if merge_point_clouds else len(self.cameras)
+        self.feature_dim = point_feature_dim * views + state_feature_dim
 
     def encoder_for(self, camera: str) -> PointNetEncoder:
         return self.point_encoders["shared" if self.share_point_encoders else _module_key(camera)]
 
     def forward(self, clouds: dict[str, Tensor], state: Tensor) -> Tensor:
         """clouds[camera]: (B, T, N, C); state: (B, T, S) -> C: (B, T * feature_dim)."""
-        features = [self.encoder_for(camera)(clouds[camera]) for camera in self.cameras]
+        if self.merge_point_clouds:
+            merged = torch.cat([clouds[camera] for camera in self.cameras], dim=-2)  # (B, T, sum N, C)
+            features = [self.point_encoders["shared"](merged)]
+        else:
+            features = [self.encoder_for(camera)(clouds[camera]) for camera in self.cameras]
         features.append(self.state_encoder(state))
         per_step = torch.cat(features, dim=-1)  # (B, T, feature_dim)
         return per_step.flatten(start_dim=1)

@@ -44,7 +44,8 @@ METHODS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "ddpm": (("--policy.objective=ddpm",), ()),
     "no_multistep": (("--policy.lambda_multistep=0",), ()),
     "no_vel": (("--policy.lambda_vel=0",), ()),
-    "shared_pointnet": (("--policy.share_point_encoders=true",), ()),
+    "shared_pointnet": (("--policy.share_point_encoders=true",), ()),  # one PointNet, each view apart
+    "merged_cloud": (("--policy.merge_point_clouds=true",), ()),  # the paper's single merged-cloud encoder
     # Euler inference of the full model: at RK4-30's step count, and at its NFE budget (120).
     "euler_same_steps": ((), ("--policy.solver=euler", "--policy.num_inference_steps=30")),
     "euler_same_nfe": ((), ("--policy.solver=euler", "--policy.num_inference_steps=120")),
@@ -88,7 +89,7 @@ GRIDS: dict[str, GridSpec] = {
     ),  # fmt: skip
     "fr3_long_horizon_cpu": GridSpec(
         tasks=("microwave-kettle",), methods=("trajfm", "consistency_fm", "ddpm"), seeds=(0, 1, 2),
-        ablations=("no_multistep", "no_vel", "euler_same_steps", "euler_same_nfe", "shared_pointnet"),
+        ablations=("no_multistep", "no_vel", "euler_same_steps", "euler_same_nfe", "merged_cloud"),
     ),  # fmt: skip
 }
 

@@ -78,7 +78,10 @@ class TrajFMConfig(PreTrainedConfig):
         use_film_scale_modulation: FiLM with scale and bias (as DP3).
         point_feature_dim: per-camera PointNet output (64). state_feature_dim: state MLP
             output (64). pointnet_hidden_dims: per-point MLP widths (64, 128, 256).
-        share_point_encoders: one PointNet for every camera (the "w/o dual-view" ablation).
+        share_point_encoders: one PointNet applied to each camera's cloud separately (an ablation
+            of this project; the condition keeps its size).
+        merge_point_clouds: the paper's "w/o dual-view" ablation (section VI-D): all cameras'
+            clouds (in one common frame) concatenated into one cloud for a single PointNet.
 
     EMA (section V-F):
         use_ema: keep an EMA of the weights; saved with the checkpoint and used for inference.
@@ -152,6 +155,7 @@ class TrajFMConfig(PreTrainedConfig):
     state_feature_dim: int = 64
     pointnet_hidden_dims: tuple[int, ...] = (64, 128, 256)
     share_point_encoders: bool = False
+    merge_point_clouds: bool = False
 
     # EMA.
     use_ema: bool = True
@@ -299,9 +303,11 @@ class TrajFMConfig(PreTrainedConfig):
                 raise ValueError(
                     f"Point-cloud feature '{key}' must have shape (N, 3) xyz or (N, 6) xyz+rgb, got {shape}"
                 )
-        if self.share_point_encoders and len({tuple(ft.shape)[1] for ft in clouds.values()}) > 1:
+        if self.share_point_encoders and self.merge_point_clouds:
+            raise ValueError("policy.share_point_encoders and policy.merge_point_clouds are two ablations; choose one")
+        if (self.share_point_encoders or self.merge_point_clouds) and len({tuple(ft.shape)[1] for ft in clouds.values()}) > 1:
             raise ValueError(
-                "policy.share_point_encoders=true needs the same channels in every point cloud, got "
+                "policy.share_point_encoders / merge_point_clouds need the same channels in every point cloud, got "
                 + ", ".join(f"{k}: {tuple(ft.shape)}" for k, ft in clouds.items())
             )
         state = inputs.get(OBS_STATE)

@@ -72,6 +72,7 @@ class TrajFMModel(nn.Module):
             state_feature_dim=config.state_feature_dim,
             pointnet_hidden_dims=tuple(config.pointnet_hidden_dims),
             share_point_encoders=config.share_point_encoders,
+            merge_point_clouds=config.merge_point_clouds,
         )
         self.action_dim = int(config.action_feature.shape[0])
         self.velocity_net = VelocityUNet(

@@ -21,7 +21,8 @@ RUN_NAMES = {
     "no_multistep": "w/o multi-step consistency",
     "no_vel": "w/o velocity regularisation",
     "euler": "w/o RK4 (Euler inference)",
-    "shared_pointnet": "w/o dual view (shared PointNet)",
+    "shared_pointnet": "one PointNet applied to each view",
+    "merged_cloud": "w/o dual view (one PointNet, merged cloud)",
 }
 
 
