@@ -78,6 +78,33 @@ def test_env_observation_layout_and_world_frame():
         env.close()
 
 
+def test_full_episodes_flag_runs_past_the_first_success():
+    """DP3's protocol: no stop at success, success stays set, reward summed over the whole episode."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    results = {}
+    for full in (False, True):
+        env = MetaworldRGBDEnv("drawer-open-v3", image_size=16, cameras=("corner2",), max_episode_steps=140, full_episodes=full)
+        expert = ENV_POLICY_MAP["drawer-open-v3"]()
+        try:
+            env.reset(seed=0)
+            steps, total, first_success, ended = 0, 0.0, None, False
+            while steps < 140 and not ended:
+                _, reward, terminated, truncated, info = env.step(expert.get_action(env.last_raw_obs))
+                steps, total = steps + 1, total + float(reward)
+                if info["is_success"] and first_success is None:
+                    first_success = steps
+                ended = terminated or truncated
+                if full and first_success is not None:
+                    assert info["is_success"]  # sticky once any step succeeded
+            results[full] = (steps, total, first_success)
+        finally:
+            env.close()
+    (steps_l, reward_l, first_l), (steps_f, reward_f, first_f) = results[False], results[True]
+    assert first_l is not None and steps_l == first_l  # LeRobot's: ends at the first success
+    assert first_f == first_l and steps_f == 140 and reward_f > reward_l
+
+
 def test_env_seeds_give_the_same_initial_state():
     env = MetaworldRGBDEnv("drawer-open-v3", image_size=IMAGE)
     try:

@@ -24,6 +24,10 @@ class MetaworldRGBDEnvConfig(EnvConfig):
         fast_render: shadows, reflections and multi-sampling off (~17 ms instead of ~100 ms
             per RGB-D pair at 128x128 measured here).
         episode_length: step limit per episode (MetaWorld's is 500).
+        full_episodes: DP3's evaluation protocol (off by default): every episode runs to
+            ``episode_length`` instead of ending at its first success, so ``sum_reward`` is the
+            reward of the whole fixed-length episode; success = any step succeeded. Compare
+            rewards across methods under the same protocol only.
     """
 
     task: str = "drawer-open-v3"
@@ -33,6 +37,7 @@ class MetaworldRGBDEnvConfig(EnvConfig):
     visualization_size: int = 256
     fast_render: bool = True
     episode_length: int = 500
+    full_episodes: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -66,6 +71,7 @@ class MetaworldRGBDEnvConfig(EnvConfig):
             "visualization_size": self.visualization_size,
             "fast_render": self.fast_render,
             "max_episode_steps": self.episode_length,
+            "full_episodes": self.full_episodes,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):

@@ -69,6 +69,7 @@ class MetaworldRGBDEnv(MetaworldEnv):
         visualization_size: int = 256,
         fast_render: bool = True,
         max_episode_steps: int = 500,
+        full_episodes: bool = False,
     ):
         super().__init__(
             task=task,
@@ -83,6 +84,11 @@ class MetaworldRGBDEnv(MetaworldEnv):
         self.image_size = image_size
         self.fast_render = fast_render
         self._max_episode_steps = max_episode_steps
+        # DP3's evaluation protocol: run every episode to its step limit (no stop at the first
+        # success), so the summed reward covers the whole episode; is_success stays True once any
+        # step succeeded.
+        self.full_episodes = full_episodes
+        self._succeeded = False
         self._renderer = None
         self._vis_renderer = None
         self.last_raw_obs: np.ndarray | None = None
@@ -98,6 +104,25 @@ class MetaworldRGBDEnv(MetaworldEnv):
             obs_spaces[f"camera_pose.{cam}"] = spaces.Box(-np.inf, np.inf, shape=(4, 4), dtype=np.float32)
             obs_spaces[f"camera_intrinsics.{cam}"] = spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32)
         self.observation_space = spaces.Dict(obs_spaces)
+
+    def reset(self, seed: int | None = None, **kwargs):
+        self._succeeded = False
+        return super().reset(seed=seed, **kwargs)
+
+    def step(self, action):
+        if not self.full_episodes:
+            return super().step(action)  # LeRobot's: the episode ends at the first success
+        action = np.asarray(action, dtype=np.float32)
+        if action.ndim != 1:
+            raise ValueError(f"Expected action to be 1-D (shape (action_dim,)), but got shape {action.shape}")
+        raw_obs, reward, done, truncated, info = self._env.step(action)
+        self._succeeded = self._succeeded or bool(info.get("success", 0))
+        info.update({"task": self.task, "done": done, "is_success": self._succeeded})
+        observation = self._format_raw_obs(raw_obs)
+        if done:
+            info["final_info"] = {"task": self.task, "done": bool(done), "is_success": self._succeeded}
+            self.reset()
+        return observation, reward, bool(done), truncated, info
 
     # ----- rendering -----
     def _ensure_env(self) -> None:

@@ -85,7 +85,7 @@ GRIDS: dict[str, GridSpec] = {
     ),  # fmt: skip
     "metaworld_cpu": GridSpec(
         tasks=("assembly-v3", "bin-picking-v3", "drawer-open-v3"), methods=("trajfm", "consistency_fm", "ddpm"),
-        seeds=(0, 1, 2),
+        seeds=(0, 1, 2), extra_eval_args=("--env.full_episodes=true",),  # DP3's reward protocol
     ),  # fmt: skip
     "fr3_long_horizon_cpu": GridSpec(
         tasks=("microwave-kettle",), methods=("trajfm", "consistency_fm", "ddpm"), seeds=(0, 1, 2),
