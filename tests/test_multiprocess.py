@@ -92,4 +92,6 @@ def test_ddp_checkpoint_loads_in_one_process_with_the_training_actions(ddp_runs,
     assert int(policy.ema.n_averaged) == 2 and int(policy.train_step) == 2
     obs, noise = fixed_observation(policy.config)
     expected = torch.load(out / f"{objective}_actions.pt")
-    torch.testing.assert_close(policy.predict_action_chunk(obs, noise=noise), expected, rtol=0, atol=0)
+    # Same weights and noise; torchrun runs its ranks with OMP_NUM_THREADS=1 while this process may
+    # use more threads, which changes the summation order of the matmuls/convolutions (~1e-7 here).
+    torch.testing.assert_close(policy.predict_action_chunk(obs, noise=noise), expected, rtol=1e-5, atol=1e-5)
