@@ -9,24 +9,22 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval for ``successes`` out of ``n`` trials, as fractions in [0, 1]."""
+    """Wilson score interval for ``successes`` out of ``n`` trials, as fractions in [0, 1]
+    (scipy's ``binomtest(...).proportion_ci(method="wilson")``, with this project's errors)."""
+    from scipy.stats import binomtest
+
     if n <= 0:
         raise ValueError(f"wilson_interval needs n >= 1 trials, got {n}")
     if not 0 <= successes <= n:
         raise ValueError(f"successes must be in [0, n={n}], got {successes}")
-    z = _z(confidence)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(ci.low), float(ci.high)
 
 
 def bootstrap_mean_interval(
@@ -55,11 +53,3 @@ def paired_difference(
     diff = np.array([float(a[k]) - float(b[k]) for k in keys])
     low, high = bootstrap_mean_interval(diff, confidence, n_resamples, seed)
     return {"mean": float(diff.mean()), "low": low, "high": high, "n_pairs": len(keys)}
-
-
-def _z(confidence: float) -> float:
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-    from statistics import NormalDist
-
-    return NormalDist().inv_cdf(0.5 + confidence / 2)
