@@ -240,17 +240,27 @@ def test_a_bad_per_frame_pose_is_an_error_naming_the_camera():
         assert_project_error(info.value, str(pose.shape), ["wrist"])
 
 
-def test_all_zero_depth_is_an_error_naming_the_camera():
+def test_empty_frames_hold_the_last_cloud_and_an_episode_cannot_start_empty():
     _, pre, _ = make_setup()
-    obs = good_observation(np.random.default_rng(4))
-    obs["observation.images.front_depth"] = torch.zeros(1, 1, H, W)
+    zero_depth = good_observation(np.random.default_rng(4))
+    zero_depth["observation.images.front_depth"] = torch.zeros(1, 1, H, W)
+    out_of_crop = good_observation(np.random.default_rng(4))
+    out_of_crop["observation.images.front_depth"] = torch.full((1, 1, H, W), 4000.0)  # valid depth, outside the crop
+    # first frame of an episode: nothing to hold, an error naming the camera
     with pytest.raises(ValueError, match="front: no valid depth pixels") as info:
-        pre(obs)
+        pre(zero_depth)
     assert_project_error(info.value, "zero depth", ["front"])
-    obs = good_observation(np.random.default_rng(4))
-    obs["observation.images.front_depth"] = torch.full((1, 1, H, W), 4000.0)  # valid depth, outside the crop
     with pytest.raises(ValueError, match="front: the crop box .* leaves no points"):
-        pre(obs)
+        pre(out_of_crop)
+    # mid-episode: the pre-processor holds the camera's last cloud (a logged, handled case)
+    good = pre(good_observation(np.random.default_rng(5)))
+    for empty in (zero_depth, out_of_crop):
+        held = pre(empty)
+        for key in (k for k in good if k.startswith("observation.point_cloud.front")):
+            assert torch.equal(held[key], good[key]), key
+    pre.reset()  # LeRobot's rollout resets the pipeline at each episode start
+    with pytest.raises(ValueError, match="no earlier cloud"):
+        pre(out_of_crop)
 
 
 def tree_digest(root: Path) -> str:

@@ -86,3 +86,51 @@ def test_errors_name_the_camera():
     features = {"observation.images.cam_depth": {"info": {"is_depth_map": True, "calibration": {"intrinsics": K.tolist(), "extrinsics": None}}}}
     with pytest.raises(ValueError, match="camera 'cam'.*neither static extrinsics"):
         camera_config_from_features(features, "cam", pc.PointCloudSpec(use_rgb=False))
+
+
+def _two_slot_step(on_empty="hold"):
+    pose = look_at([0.3, -0.2, 0.8], [0, 0, 0])
+    spec = {**SPEC, "crop_min": [-1, -1, -0.05], "crop_max": [1, 1, 0.05]}  # a box around the table plane
+    step = RGBDToPointCloudStep(
+        cameras={"front": {"calibration": {"intrinsics": K.tolist(), "extrinsics": pose.tolist()}, "spec": spec}}, on_empty=on_empty
+    )
+    rgb, depth = frames_of_a_plane(pose)
+    return step, rgb, depth
+
+
+def _observation(rgb, depth, empty_slots=(), scale=1.0):
+    """Two batch slots (two envs); the slots in ``empty_slots`` see nothing in the crop box."""
+    depth = (depth * scale).expand(2, 1, H, W).clone()
+    for slot in empty_slots:
+        depth[slot] = 5000.0  # 5 m: valid depth, far below the table, outside the box
+    return {"observation.images.front": rgb.expand(2, 3, H, W), "observation.images.front_depth": depth}
+
+
+def test_an_empty_crop_mid_episode_holds_the_slots_last_cloud(caplog):
+    step, rgb, depth = _two_slot_step()
+    first = step.observation(_observation(rgb, depth))["observation.point_cloud.front"]
+    # the camera sees the plane a little differently (a different cloud), but slot 1 sees nothing
+    with caplog.at_level("WARNING"):
+        second = step.observation(_observation(rgb, depth, empty_slots=(1,), scale=1.001))["observation.point_cloud.front"]
+    assert torch.equal(second[1], first[1])  # held
+    assert not torch.equal(second[0], first[0])  # slot 0 built afresh
+    assert step.held_frames == {"front": 1}
+    assert "front: the crop box" in caplog.text and "holding its last cloud" in caplog.text
+    second[1].zero_()  # the held copy is not aliased with what the step keeps
+    third = step.observation(_observation(rgb, depth, empty_slots=(1,)))["observation.point_cloud.front"]
+    assert torch.equal(third[1], first[1]) and step.held_frames == {"front": 2}
+
+
+def test_after_reset_or_with_on_empty_error_an_empty_frame_is_an_error():
+    step, rgb, depth = _two_slot_step()
+    step.observation(_observation(rgb, depth))
+    step.reset()  # a new episode: nothing to hold
+    with pytest.raises(pc.EmptyPointCloudError, match="front: the crop box .* no earlier cloud of camera 'front' to hold"):
+        step.observation(_observation(rgb, depth, empty_slots=(0,)))
+    strict, rgb, depth = _two_slot_step(on_empty="error")
+    strict.observation(_observation(rgb, depth))
+    with pytest.raises(pc.EmptyPointCloudError, match="front: the crop box"):
+        strict.observation(_observation(rgb, depth, empty_slots=(0,)))
+    with pytest.raises(ValueError, match="on_empty must be one of"):
+        RGBDToPointCloudStep(cameras={}, on_empty="zeros")
+    assert RGBDToPointCloudStep(cameras={}, on_empty="error").get_config()["on_empty"] == "error"

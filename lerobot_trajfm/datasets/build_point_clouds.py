@@ -12,6 +12,10 @@ are built by the same processor step the policy uses at deployment.
 
 A dataset that already holds point clouds is left alone (nothing to do). The output is
 written to a hidden sibling directory and moved into place only when complete.
+
+A frame whose crop is empty holds the camera's previous cloud of the same episode, exactly as
+the deployed pre-processor does (``RGBDToPointCloudStep.on_empty``); the count is logged. An
+episode whose first frame is empty is an error naming the episode and frame.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..geometry.pointcloud import PointCloudSpec
+from ..geometry.pointcloud import PointCloudError, PointCloudSpec
 from .io import atomic_dataset_dir, load_local_dataset
 from ..processors.rgbd_to_point_cloud import (
     DEPTH_KEY,
@@ -124,10 +128,15 @@ def build_point_clouds(cfg: BuildPointCloudsConfig) -> Path:
         for index in tqdm(range(len(source)), desc="Building point clouds", unit="frame"):
             frame = source[index]
             frame_episode = int(frame["episode_index"])
-            if episode is not None and frame_episode != episode:
-                out.save_episode()
+            if frame_episode != episode:
+                if episode is not None:
+                    out.save_episode()
+                step.reset()  # empty frames hold a cloud of their own episode only, as at deployment
             episode = frame_episode
-            clouds = step.observation(frame_observation(frame, cameras, features))
+            try:
+                clouds = step.observation(frame_observation(frame, cameras, features))
+            except PointCloudError as error:
+                raise PointCloudError(f"{cfg.root}: episode {frame_episode}, frame {int(frame['frame_index'])}: {error}") from None
             row = {key: _numpy(frame[key], copied[key]) for key in copied}
             row.update({k: v.numpy() for k, v in clouds.items() if k.startswith("observation.point_cloud.")})
             row["task"] = frame["task"]
@@ -135,6 +144,11 @@ def build_point_clouds(cfg: BuildPointCloudsConfig) -> Path:
         if episode is not None:
             out.save_episode()
         out.finalize()
+    for camera, count in step.held_frames.items():
+        logger.warning(
+            "%s: %d of %d frames had no point in the crop box (or no valid depth) and hold the camera's previous cloud",
+            camera, count, len(source),
+        )  # fmt: skip
     logger.info(
         "Wrote %d episodes / %d frames with clouds %s to %s",
         source.num_episodes, len(source), [f"observation.point_cloud.{c}" for c in cameras], output_root,

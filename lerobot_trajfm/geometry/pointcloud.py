@@ -29,6 +29,13 @@ class PointCloudError(ValueError):
     """A frame that cannot give a point cloud (no valid depth, nothing inside the crop...)."""
 
 
+class EmptyPointCloudError(PointCloudError):
+    """A well-formed frame that has no point to give: no valid depth pixel, or none inside the
+    crop box. At run time this is a sensor situation, not a bug (a wrist camera pressed against
+    a surface, or looking out of the workspace); callers that stream frames may hold the last
+    cloud instead (see ``RGBDToPointCloudStep.on_empty``)."""
+
+
 @dataclass
 class PointCloudSpec:
     """How one camera's RGB-D frame becomes a fixed-size point cloud.
@@ -204,7 +211,7 @@ def downsample(points: np.ndarray, n: int, method: str = "fps", seed: int = 0, n
     order (a max-pooling encoder sees the same set); this is logged once per camera."""
     count = len(points)
     if count == 0:
-        raise PointCloudError(f"{name}: no points to sample from")
+        raise EmptyPointCloudError(f"{name}: no points to sample from")
     if count < n:
         if name not in _warned_few_points:
             _warned_few_points.add(name)
@@ -254,7 +261,7 @@ def rgbd_to_point_cloud(
     transform = check_pose(transform, f"{name} camera pose")
     mask = valid_depth_mask(depth, spec.depth_min, spec.depth_max)
     if not mask.any():
-        raise PointCloudError(f"{name}: no valid depth pixels in ({spec.depth_min}, {spec.depth_max}] m")
+        raise EmptyPointCloudError(f"{name}: no valid depth pixels in ({spec.depth_min}, {spec.depth_max}] m")
     points = transform_points(backproject(depth, calibration.intrinsics, mask), transform)
     if spec.use_rgb:
         if rgb is None:
@@ -269,7 +276,7 @@ def rgbd_to_point_cloud(
     if spec.crop_min is not None:
         inside = crop_mask(points[:, :3], spec.crop_min, spec.crop_max)
         if not inside.any():
-            raise PointCloudError(
+            raise EmptyPointCloudError(
                 f"{name}: the crop box {spec.crop_min} - {spec.crop_max} leaves no points "
                 f"({len(points)} valid points, bounds {points[:, :3].min(0).round(3)} - {points[:, :3].max(0).round(3)})"
             )

@@ -15,7 +15,16 @@ For each configured camera ``<cam>`` it reads
 - ``observation.camera_intrinsics.<cam>`` (..., 3, 3) if present, else the calibrated
   intrinsics;
 
-and writes ``observation.point_cloud.<cam>`` (..., N, 3 | 6) float32. An observation that
+and writes ``observation.point_cloud.<cam>`` (..., N, 3 | 6) float32.
+
+A well-formed frame with no point to give (no valid depth pixel, or none inside the crop box:
+a wrist camera against a surface or looking out of the workspace) is a sensor situation, not
+a bug. With ``on_empty="hold"`` (the default) the step then reuses the last cloud it built for
+that camera (and batch slot), logging it, so a closed-loop rollout does not crash mid-episode;
+:meth:`RGBDToPointCloudStep.reset` forgets held clouds, and a frame with nothing to hold
+(the first of an episode) is still an error, since no cloud can be made up honestly.
+``on_empty="error"`` raises on every empty frame. The dataset builder resets the step at
+every episode start, so training data and deployment handle empty frames alike. An observation that
 already holds the cloud is left as it is, so the same saved pipeline serves training on a
 dataset with pre-built clouds and deployment on raw RGB-D frames. The conversion itself is
 :func:`lerobot_trajfm.geometry.pointcloud.rgbd_to_point_cloud`; the offline dataset builder
@@ -24,6 +33,7 @@ calls this same step, so identical frames give identical clouds on both paths.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,6 +45,7 @@ from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 
 from ..geometry.pointcloud import (
     CameraCalibration,
+    EmptyPointCloudError,
     PointCloudError,
     PointCloudSpec,
     pose_from_xyz_quat,
@@ -48,6 +59,9 @@ POSE_KEY = "observation.camera_pose.{camera}"
 INTRINSICS_KEY = "observation.camera_intrinsics.{camera}"
 STATE_KEY = "observation.state"
 DEPTH_UNITS = {"m": 1.0, "mm": 1e-3}
+ON_EMPTY = ("hold", "error")
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -83,11 +97,18 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
     Args:
         cameras: camera name -> :class:`CameraCloudConfig` fields (calibration, spec,
             depth_unit, moving).
+        on_empty: what a frame with no point (no valid depth, empty crop) gives: "hold" the
+            camera's last cloud since :meth:`reset` (an error if there is none), or "error".
     """
 
     cameras: dict[str, dict] = field(default_factory=dict)
+    on_empty: str = "hold"
 
     def __post_init__(self):
+        if self.on_empty not in ON_EMPTY:
+            raise ValueError(f"on_empty must be one of {ON_EMPTY}, got {self.on_empty!r}")
+        self._held: dict[str, np.ndarray] = {}  # camera -> (frames, N, C), its last clouds
+        self.held_frames: dict[str, int] = {}  # camera -> empty frames answered by a held cloud
         self._configs = {}
         for name, cfg in self.cameras.items():
             try:
@@ -98,7 +119,11 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
                 raise ValueError(f"camera '{name}': invalid point-cloud recipe: {error}") from None
 
     def get_config(self) -> dict[str, Any]:
-        return {"cameras": self.cameras}
+        return {"cameras": self.cameras, "on_empty": self.on_empty}
+
+    def reset(self) -> None:
+        """Forget held clouds (a new episode starts); LeRobot calls it through the pipeline."""
+        self._held.clear()
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         observation = dict(observation)
@@ -138,12 +163,15 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
         poses = self._poses(observation, camera, cfg, frames)
         intrinsics = self._per_frame(observation, INTRINSICS_KEY.format(camera=camera), (3, 3), frames, camera=camera)
         clouds = []
+        held = self._held.get(camera)
+        if held is not None and len(held) != frames:
+            held = None  # a different batch layout: slots do not correspond
         for i in range(frames):
             calibration = cfg._calibration
             if intrinsics is not None:
                 calibration = CameraCalibration(intrinsics[i], calibration.extrinsics)
-            clouds.append(
-                rgbd_to_point_cloud(
+            try:
+                cloud = rgbd_to_point_cloud(
                     depth[i],
                     calibration,
                     cfg._spec,
@@ -151,8 +179,24 @@ class RGBDToPointCloudStep(ObservationProcessorStep):
                     pose=None if poses is None else poses[i],
                     name=camera,
                 )
-            )
-        cloud = torch.from_numpy(np.stack(clouds))
+            except EmptyPointCloudError as error:
+                if self.on_empty == "error":
+                    raise
+                if held is None:
+                    raise EmptyPointCloudError(
+                        f"{error}; and no earlier cloud of camera '{camera}' to hold (on_empty='hold' "
+                        "reuses the last cloud within an episode, and this is its first frame)"
+                    ) from None
+                cloud = held[i]
+                count = self.held_frames.get(camera, 0) + 1
+                self.held_frames[camera] = count
+                if count & (count - 1) == 0:  # 1st, 2nd, 4th, 8th... so a long dropout stays readable
+                    logger.warning("%s; holding its last cloud (%d empty frame(s) held so far)", error, count)
+            clouds.append(cloud)
+        stacked = np.stack(clouds)
+        if self.on_empty == "hold":
+            self._held[camera] = stacked
+        cloud = torch.from_numpy(stacked.copy() if self.on_empty == "hold" else stacked)
         return cloud.reshape(*lead, *cloud.shape[1:])
 
     def _poses(self, observation: dict, camera: str, cfg: CameraCloudConfig, frames: int) -> np.ndarray | None:
