@@ -26,8 +26,8 @@ from lerobot_trajfm.robots import ActionError, ActionLimitError, FrankaFR3, Spot
 from lerobot_trajfm.robots.dataset_format import dataset_features
 from lerobot_trajfm.robots.embodiments import EMBODIMENTS, FRANKA_FR3, SPOT
 from lerobot_trajfm.robots.make_dataset import MakeRobotDatasetConfig, make_dataset
-from lerobot_trajfm.robots.scene import surface_distance
-from lerobot_trajfm.robots.synthetic import frame_primitives, generate_episode
+from lerobot_trajfm.robots.synthetic import COLOURS, generate_episode, pose_scene
+from lerobot_trajfm.sim.tabletop import TabletopScene
 from lerobot_trajfm.geometry.poses import apply_delta, pose_from_xyz_quat
 
 BIN = Path(sys.executable).parent
@@ -159,9 +159,11 @@ def test_generator_rejects_bad_settings(tmp_path):
 def test_synthetic_episode_is_kinematically_consistent(robot):
     emb = EMBODIMENTS[robot]
     ep = generate_episode(emb, np.random.default_rng(0), 24, H, W)
+    fk = TabletopScene(emb, [], render=False)  # a fresh MuJoCo model of the arm: independent FK
     for t in range(24):
-        tool = emb.chain.forward(ep.q[t])
+        tool = fk.tool_pose_of(ep.q[t])
         assert np.allclose(tool, ep.tool_poses[t], atol=1e-9)
+        assert np.all(ep.q[t] >= emb.chain.lower - 1e-6) and np.all(ep.q[t] <= emb.chain.upper + 1e-6)
         assert np.allclose(pose_from_xyz_quat(ep.states[t, 14:21]), tool, atol=1e-5)  # EE pose in the state
         assert np.allclose(ep.camera_poses["eye_in_hand"][t], tool @ emb.camera("eye_in_hand").mount)
         if t:  # joint velocities are finite differences of the positions
@@ -177,7 +179,9 @@ def test_synthetic_episode_is_kinematically_consistent(robot):
 @pytest.mark.parametrize("robot,frame", [("franka_fr3", "end_effector"), ("spot", "base")])
 def test_stored_depth_and_calibration_back_project_onto_the_scene(robot, frame, tmp_path):
     """Depth from the dataset, back-projected with the calibration in meta/info.json, lands on
-    the surfaces of the scene that was ray cast (both cameras, every frame)."""
+    the surfaces of the scene that was rendered: MuJoCo's analytic ray casts (``mj_ray``, not
+    the rasteriser) from the calibrated camera through sampled pixels give the same depth, and
+    table pixels lie on the table plane (both cameras, every third frame)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_trajfm.robots.dataset_format import camera_pose
@@ -189,8 +193,12 @@ def test_stored_depth_and_calibration_back_project_onto_the_scene(robot, frame, 
     features = ds.meta.features
     calib = features["observation.images.eye_in_hand_depth"]["info"]["calibration"]
     assert calib["frame"] == frame and (calib["pose_feature"] is not None) == (frame == "base")
-    worst = 0.0
+    scene = TabletopScene(emb, [{**o, "rgb": COLOURS[o["colour"]], "pose": episode.object_poses[0, i]}
+                                for i, o in enumerate(episode.objects)], height=H, width=W, render=False)  # fmt: skip
+    rng = np.random.default_rng(0)
+    errors, worst_table = [], 0.0
     for t in range(0, FRAMES, 3):
+        pose_scene(scene, episode.q[t], episode.opening[t], episode.object_poses[t])
         item = ds[t]
         for cam in emb.cameras:
             info = features[f"observation.images.{cam.name}_depth"]["info"]["calibration"]
@@ -199,13 +207,28 @@ def test_stored_depth_and_calibration_back_project_onto_the_scene(robot, frame, 
             poses = {k: v.numpy() for k, v in item.items() if k.startswith("observation.camera_pose.")}
             pose = camera_pose(info, item["observation.state"].numpy(), emb.state_names, poses)
             assert np.allclose(pose, episode.camera_poses[cam.name][t], atol=1e-5)
+            assert np.allclose(scene.camera_pose(cam.name), pose, atol=1e-5)  # the rendered camera is the calibrated one
             mask = depth > 0
-            points = transform_points(backproject(depth, np.asarray(info["intrinsics"]), mask), pose)
-            scene = frame_primitives(emb, episode.objects, episode.object_poses[t], episode.tool_poses[t],
-                                     episode.opening[t], cam.moving)  # fmt: skip
-            worst = max(worst, float(surface_distance(scene, points).max()))
             assert mask.mean() > 0.8
-    assert worst < 2e-4, worst
+            K = np.asarray(info["intrinsics"])
+            v, u = np.nonzero(mask)
+            pick = rng.choice(len(u), size=min(200, len(u)), replace=False)
+            cast, hit = scene.ray_depth(cam.name, K, np.stack([u[pick], v[pick]], axis=1).astype(np.float64))
+            error = np.abs(cast - depth[v[pick], u[pick]])
+            errors.append(error)
+            sub = np.zeros_like(mask)
+            sub[v[pick], u[pick]] = True
+            points = transform_points(backproject(depth, K, sub), pose)  # row-major order, as np.nonzero
+            order = np.argsort(v[pick] * W + u[pick])
+            table = (hit[order] == "table") & (error[order] < 1e-3)  # off silhouettes
+            assert table.any() and (hit != "table").any()  # the table and something on it are in view
+            worst_table = max(worst_table, float(np.abs(points[table, 2] - emb.table_height).max()))
+    # Rendered depth agrees with analytic ray casts to a fraction of a mm (cylinders and capsules
+    # are tessellated for rendering: 28 slices put a 3 cm radius off by up to 0.2 mm), except on
+    # a few silhouette pixels, where the tessellated outline and the true one cover different pixels.
+    errors = np.concatenate(errors)
+    assert np.quantile(errors, 0.97) < 1e-3 and np.median(errors) < 2e-4, (np.quantile(errors, [0.5, 0.97, 1.0]), len(errors))
+    assert worst_table < 5e-4, worst_table
 
 
 # ----------------------------------------------------------------------------------------------

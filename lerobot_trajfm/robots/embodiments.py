@@ -21,10 +21,14 @@ arm_wr0, arm_wr1, arm_f1x (gripper jaw, 0 = closed, -1.57 = open) .pos (rad), th
 seven .vel (rad/s), and hand_x/y/z.pos, hand_qx/qy/qz/qw.pos of the hand (tool) frame in
 Spot's body frame, which plays the role of the robot base while Spot stands.
 
-The kinematic chains are used by the synthetic scene generator only. The FR3 chain is the
-published Franka arm kinematics (identical to the Panda's) with the Franka Hand TCP; the
-Spot arm chain is an approximation of Spot's arm (link lengths rounded from public
-drawings) - good enough for consistent synthetic data, not for controlling a real Spot.
+The kinematic chains are data (URDF-style joint origins, axes and limits) for the synthetic
+tabletop (:mod:`lerobot_trajfm.sim.tabletop`), which builds them as MuJoCo bodies; MuJoCo
+computes their kinematics and mink their IK. The FR3 chain is the published Franka arm
+kinematics (identical to the Panda's) with the Franka Hand TCP; the Spot arm chain is an
+approximation of Spot's arm (link lengths rounded from public drawings) - good enough for
+consistent synthetic data, not for controlling a real Spot (no Spot model ships in any
+package reachable here). The FR3's closed-loop simulation uses the Franka model that
+gymnasium-robotics ships instead (:mod:`lerobot_trajfm.sim.fr3_kitchen`).
 """
 
 from __future__ import annotations
@@ -33,7 +37,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kinematics import Chain, Joint
 from ..geometry.poses import look_at, make_pose, rpy, rotation_y, rotation_z, xyz_quat_from_pose
 
 ACTION_NAMES = (
@@ -42,6 +45,41 @@ ACTION_NAMES = (
 AGENT_VIEW = "agentview"
 EYE_IN_HAND = "eye_in_hand"
 FPS = 20
+
+
+@dataclass(frozen=True)
+class Joint:
+    """A revolute joint: a fixed ``origin`` (4x4, from the previous joint frame, URDF style)
+    followed by a rotation of q about ``axis`` (unit, in the joint frame), within
+    [``lower``, ``upper``] rad."""
+
+    name: str
+    origin: np.ndarray
+    axis: tuple[float, float, float]
+    lower: float
+    upper: float
+
+
+@dataclass(frozen=True)
+class Chain:
+    """An arm as data: base -> ``joints`` -> ``tool`` (fixed, from the last joint frame to the
+    tool frame); ``neutral`` is a joint configuration with the tool pointing down."""
+
+    joints: tuple[Joint, ...]
+    tool: np.ndarray
+    neutral: tuple[float, ...]
+
+    @property
+    def dof(self) -> int:
+        return len(self.joints)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([j.lower for j in self.joints])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([j.upper for j in self.joints])
 
 
 @dataclass(frozen=True)

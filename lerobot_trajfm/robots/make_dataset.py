@@ -3,8 +3,8 @@
     lerobot-trajfm-make-robot-dataset --robot=franka_fr3 --root=data/fr3_synthetic \
         --num_episodes=10 --frames_per_episode=60 --seed=0
 
-Each episode is a pick-up in a ray-cast scene (table + boxes/cylinders, see
-:mod:`lerobot_trajfm.robots.synthetic`) seen by the robot's agent-view and eye-in-hand
+Each episode is a pick-up on a MuJoCo tabletop (the arm, a table, boxes and cylinders, see
+:mod:`lerobot_trajfm.robots.synthetic` and :mod:`lerobot_trajfm.sim.tabletop`) seen by the robot's agent-view and eye-in-hand
 RGB-D cameras, with the 21-d proprioception and 7-d delta actions of the arm's motion, at
 20 fps. Depth is stored as exact float32 metres (TIFF), colour as video (``--video=true``,
 LeRobot's default) or PNG, and each depth feature carries its camera calibration, so

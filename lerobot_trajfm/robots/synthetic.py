@@ -1,17 +1,18 @@
 """Synthetic, geometrically consistent pick-up episodes for the FR3 and Spot embodiments.
 
-A scene is a table plane (checkered, so colour has texture) and 2-4 boxes and cylinders in
-the robot's workspace. The tool follows minimum-jerk segments start -> above the target
-object -> grasp height, closes the gripper, and lifts the object (which then moves with
-the hand). Every frame is solved through the arm's inverse kinematics and everything
-recorded is derived from the joint positions q_t:
+A scene is a MuJoCo tabletop (:mod:`lerobot_trajfm.sim.tabletop`: the embodiment's arm, a
+checkered table, 2-4 boxes and cylinders in the robot's workspace). The tool follows
+minimum-jerk segments start -> above the target object -> grasp height, closes the gripper,
+and lifts the object (which then moves with the hand). Every frame is solved through mink's
+inverse kinematics on the MuJoCo arm, and everything recorded is derived from the joint
+positions q_t:
 
-- tool pose T_t = FK(q_t) -> the end-effector pose in the proprioception, the eye-in-hand
-  camera pose T_t @ mount, and the delta action a_t = (p_{t+1} - p_t, log(R_{t+1} R_t^T),
-  gripper command);
+- tool pose T_t = FK(q_t) (MuJoCo) -> the end-effector pose in the proprioception, the
+  eye-in-hand camera pose T_t @ mount, and the delta action a_t = (p_{t+1} - p_t,
+  log(R_{t+1} R_t^T), gripper command);
 - joint velocities (q_t - q_{t-1}) * fps;
-- both cameras are ray cast analytically (:mod:`.scene`) from their calibrated poses, so
-  depth back-projected with the calibration lands on the scene's surfaces.
+- both cameras are rendered by MuJoCo at their calibrated poses, so depth back-projected
+  with the calibration lands on the scene's surfaces.
 
 All randomness comes from the ``numpy.random.Generator`` passed in.
 """
@@ -22,10 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .embodiments import Embodiment
-from .scene import Primitive, render
 from ..geometry.poses import delta_action, invert, make_pose, matrix_from_rotvec, rotvec_from_matrix
 from ..geometry.poses import rotation_z as rot_z
+from .embodiments import Embodiment
 
 COLOURS = {
     "red": (0.85, 0.15, 0.12),
@@ -35,7 +35,6 @@ COLOURS = {
     "orange": (0.95, 0.50, 0.10),
     "purple": (0.55, 0.22, 0.70),
 }
-TABLE_COLOUR = (0.78, 0.68, 0.52)
 HOLD_FRAMES = 4  # frames spent closing the gripper at the grasp
 MIN_FRAMES = 20  # the shortest episode; motions too fast for the action limits are refused
 GRIPPER_RATE = 0.34  # opening change per frame (fully open -> closed in 3 frames)
@@ -98,20 +97,6 @@ def _sample_objects(emb: Embodiment, rng: np.random.Generator) -> list[dict]:
     return objects
 
 
-def _gripper_parts(emb: Embodiment, tool_pose: np.ndarray, opening: float, *, palm: bool) -> list[Primitive]:
-    """Palm and two fingers in the tool frame (z = approach, fingers close along y)."""
-    parts = []
-    gap = float(np.clip(opening, 0.0, 1.0)) * emb.finger_gap
-    for sign in (1.0, -1.0):
-        finger = make_pose(None, (0.0, sign * (gap / 2 + 0.009), -0.025))
-        parts.append(Primitive("box", tool_pose @ finger, (0.01, 0.009, 0.025), (0.36, 0.36, 0.40), name="finger"))
-    if palm:
-        half_y = emb.finger_gap / 2 + 0.04
-        parts.append(Primitive("box", tool_pose @ make_pose(None, (0.0, 0.0, -0.08)), (0.025, half_y, 0.03),
-                               (0.22, 0.22, 0.25), name="palm"))  # fmt: skip
-    return parts
-
-
 def _min_jerk(s: np.ndarray) -> np.ndarray:
     return 10 * s**3 - 15 * s**4 + 6 * s**5
 
@@ -136,10 +121,11 @@ def _grasp_width(obj: dict, tool_pose: np.ndarray) -> float:
     return float(2 * sum(abs(y @ axes[:, i]) * obj["size"][i] for i in range(3)))
 
 
-def plan_waypoints(emb: Embodiment, rng: np.random.Generator, target: dict) -> list[np.ndarray]:
+def plan_waypoints(emb: Embodiment, rng: np.random.Generator, target: dict, neutral_tool: np.ndarray) -> list[np.ndarray]:
     """Start (tilted by up to ~0.2 rad), pre-grasp, grasp and lift tool poses (base frame); the
-    tool points down from the pre-grasp on."""
-    down = emb.chain.forward(emb.chain.neutral)[:3, :3]  # the neutral pose points the tool down
+    tool points down from the pre-grasp on (as at ``neutral_tool``, the tool pose of the
+    chain's neutral joints)."""
+    down = neutral_tool[:3, :3]
     ox, oy = target["xy"]
     top = emb.table_height + 2 * target["half_height"]
     if target["kind"] == "box":
@@ -165,9 +151,19 @@ def generate_episode(
 ) -> Episode:
     if num_frames < MIN_FRAMES:
         raise ValueError(f"an episode needs at least {MIN_FRAMES} frames, got {num_frames}")
+    from ..sim.tabletop import TabletopScene
+
     objects = _sample_objects(emb, rng)
+    scene = TabletopScene(emb, [{**o, "rgb": COLOURS[o["colour"]]} for o in objects], height=height, width=width)
+    try:
+        return _generate(emb, rng, num_frames, height, width, objects, scene)
+    finally:
+        scene.close()
+
+
+def _generate(emb, rng, num_frames, height, width, objects, scene) -> Episode:
     target = objects[0]
-    start, pre, grasp, lift = plan_waypoints(emb, rng, target)
+    start, pre, grasp, lift = plan_waypoints(emb, rng, target, scene.tool_pose_of(emb.chain.neutral))
 
     # Frames per moving segment: enough for the minimum-jerk peak speed (1.875 x the mean) to
     # stay within 90% of the action limits, the rest shared in proportion.
@@ -195,16 +191,16 @@ def generate_episode(
     command = np.zeros(num_frames, dtype=np.float32)
     command[close_at - 1 :] = 1.0  # command issued on the frame before the gripper starts closing
 
-    # Inverse kinematics frame by frame; the recorded motion is FK of the solution.
+    # Inverse kinematics frame by frame (mink); the recorded motion is FK of the solution.
     chain = emb.chain
     q = np.zeros((num_frames, chain.dof))
-    q_prev, _, _ = chain.inverse(plan[0], chain.neutral, iterations=400, damping=0.01)
+    q_prev, _, _ = scene.inverse(plan[0], chain.neutral, iterations=200)
     tool_poses = np.zeros((num_frames, 4, 4))
     max_error = 0.0
     for t, target_pose in enumerate(plan):
-        q_t, err_p, _ = chain.inverse(target_pose, q_prev, iterations=60, damping=0.01)
+        q_t, err_p, _ = scene.inverse(target_pose, q_prev, iterations=60)
         q[t], q_prev = q_t, q_t
-        tool_poses[t] = chain.forward(q_t)
+        tool_poses[t] = scene.tool_pose_of(q_t)
         max_error = max(max_error, err_p)
 
     # Gripper: opens fully, closes at a bounded rate until the jaws meet the object.
@@ -236,13 +232,10 @@ def generate_episode(
     depth = {cam.name: np.zeros((num_frames, height, width), dtype=np.float32) for cam in emb.cameras}
     camera_poses = {cam.name: np.zeros((num_frames, 4, 4)) for cam in emb.cameras}
     for t in range(num_frames):
+        pose_scene(scene, q[t], opening[t], object_poses[t])
         for cam in emb.cameras:
-            pose = tool_poses[t] @ cam.mount if cam.moving else cam.mount
-            camera_poses[cam.name][t] = pose
-            primitives = frame_primitives(emb, described, object_poses[t], tool_poses[t], opening[t], cam.moving)
-            rgb[cam.name][t], depth[cam.name][t], _ = render(
-                primitives, intrinsics[cam.name], pose, height, width, min_depth=cam.min_depth, max_depth=cam.max_depth
-            )
+            camera_poses[cam.name][t] = tool_poses[t] @ cam.mount if cam.moving else cam.mount
+            rgb[cam.name][t], depth[cam.name][t] = scene.render_rgbd(cam.name)
     return Episode(
         task=f"pick up the {target['colour']} {target['kind']}",
         q=q, tool_poses=tool_poses, opening=opening, command=command, states=states, actions=actions,
@@ -251,13 +244,9 @@ def generate_episode(
     )  # fmt: skip
 
 
-def frame_primitives(
-    emb: Embodiment, objects: list[dict], object_poses: np.ndarray, tool_pose: np.ndarray, opening: float, eye_in_hand: bool
-) -> list[Primitive]:
-    """What one camera sees at one frame: table, objects, fingers (and the palm, except from the
-    camera mounted on it)."""
-    table = Primitive("plane", make_pose(None, (0.0, 0.0, emb.table_height)), (), TABLE_COLOUR, name="table", checker=0.05)
-    world = [table]
-    for obj, pose in zip(objects, object_poses, strict=True):
-        world.append(Primitive(obj["kind"], pose, tuple(obj["size"]), COLOURS[obj["colour"]], name=f"{obj['colour']} {obj['kind']}"))
-    return world + _gripper_parts(emb, tool_pose, opening, palm=not eye_in_hand)
+def pose_scene(scene, q: np.ndarray, opening: float, object_poses: np.ndarray) -> None:
+    """Put one frame of an episode into its tabletop: arm joints, gripper opening, objects."""
+    scene.set_arm(q)
+    scene.set_opening(opening)
+    for i, pose in enumerate(object_poses):
+        scene.set_object_pose(i, pose)
