@@ -112,3 +112,31 @@ def test_wrong_batch_shape_names_the_feature():
     batch["observation.point_cloud.front"] = torch.randn(3, 2, 32, 6)
     with pytest.raises(ValueError, match=r"observation\.point_cloud\.front"):
         policy.forward(batch)
+
+
+def test_optimizer_preset_is_the_papers_adamw_with_the_fused_kernel():
+    import torch
+
+    from lerobot_trajfm.policy.configuration_trajfm import FusedAdamWConfig
+
+    preset = TrajFMConfig().get_optimizer_preset()
+    assert isinstance(preset, FusedAdamWConfig) and preset.type == "fused_adamw"
+    assert (preset.lr, preset.betas, preset.weight_decay, preset.grad_clip_norm) == (1e-4, (0.95, 0.999), 1e-6, 10.0)
+    torch.manual_seed(0)
+    params = [torch.nn.Parameter(torch.randn(5, 3)), torch.nn.Parameter(torch.randn(7))]
+    twins = [torch.nn.Parameter(p.detach().clone()) for p in params]
+    fused, reference = preset.build(params), torch.optim.AdamW(twins, lr=1e-4, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
+    assert fused.param_groups[0]["fused"] is True
+    for _ in range(3):
+        for p, q in zip(params, twins, strict=True):
+            p.grad = torch.sin(3 * p.detach())
+            q.grad = torch.sin(3 * q.detach())
+        fused.step()
+        reference.step()
+    for p, q in zip(params, twins, strict=True):
+        assert torch.allclose(p, q, atol=1e-7), (p - q).abs().max()
+    # param groups, as LeRobot's optimizer builders accept them, and a device without a fused kernel
+    groups = preset.build([{"params": params}])
+    assert groups.param_groups[0]["fused"] is True
+    meta = preset.build([torch.nn.Parameter(torch.zeros(2, device="meta"))])
+    assert not meta.param_groups[0]["fused"]

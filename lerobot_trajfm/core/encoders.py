@@ -36,7 +36,9 @@ class PointNetEncoder(nn.Module):
             layers.append(nn.Linear(width, hidden))
             if use_layernorm:
                 layers.append(nn.LayerNorm(hidden))
-            layers.append(nn.ReLU())
+            # in place: LayerNorm's backward needs its input, not its output, and the next
+            # Linear saves the ReLU output anyway: one activation fewer per layer (same math)
+            layers.append(nn.ReLU(inplace=True))
             width = hidden
         self.point_mlp = nn.Sequential(*layers)
         self.projection = nn.Sequential(
