@@ -236,7 +236,8 @@ def evaluate(spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: s
     return {"episodes": episodes, "overall": info["overall"]}, seconds, cmd
 
 
-def _git_commit() -> str | None:
+def git_commit() -> str | None:
+    """HEAD of the checkout this package runs from (with "-dirty" for uncommitted changes), or None."""
     try:
         root = Path(__file__).resolve().parents[2]
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
@@ -268,7 +269,7 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
         "cell": asdict(cell) | {"name": cell.name},
         "grid": asdict(spec),
         "device": device,
-        "git_commit": _git_commit(),
+        "git_commit": git_commit(),
         "machine": machine(),
         "versions": _versions(),
         "wall_clock_s": {**data_times, "train_s": train_s, "eval_s": eval_s},

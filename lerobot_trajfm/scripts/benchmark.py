@@ -118,7 +118,7 @@ def _train_once(cfg: BenchmarkConfig, n_points: int, objective: str, compile: bo
     extra = {"aux_batch_fraction": cfg.aux_batch_fraction} if objective == "trajfm" else {}
     _peak_reset(cfg.device)
     policy = _policy(cfg, n_points, objective=objective, compile=compile, **extra).train()
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())  # as lerobot-train builds it
     batch = _batch(policy, cfg.batch_size, cfg.device, with_action=True)
 
     def step():
@@ -218,7 +218,9 @@ def benchmark_inference(cfg: BenchmarkConfig, n_points: int) -> dict:
 
 
 def machine() -> dict:
-    info = {"platform": platform.platform(), "processor": _cpu_model(), "torch": torch.__version__}
+    from ..experiments.harness import git_commit
+
+    info = {"platform": platform.platform(), "processor": _cpu_model(), "torch": torch.__version__, "git_commit": git_commit()}
     info["threads"] = torch.get_num_threads()
     info["cpus"] = os.cpu_count()
     if torch.cuda.is_available():

@@ -18,6 +18,9 @@ from pathlib import Path
 
 import draccus
 
+from .benchmark_throughput import table_rows
+
+
 @dataclass
 class ReportConfig:
     docs_dir: Path = Path("docs")  # relative to the repository root (the working directory)
@@ -102,14 +105,8 @@ def throughput_table(throughput: list[tuple[str, dict]]) -> str:
             f"Data-worker CPU per batch: LeRobot's reader {loader['lerobot_reader']:.3f} s, "
             f"column cache {loader['column_cache']:.4f} s.",
             "",
-            "| setting | workers | OMP threads | updt_s | data_s | data / updt | samples/s | vs v0.1 |",
-            "|---|---|---|---|---|---|---|---|",
         ]
-        for setting, r in d["runs"].items():
-            lines.append(
-                f"| {setting} | {r['num_workers']} | {r['threads']} | {r['updt_s']:.3f} | {r['data_s']:.3f} | "
-                f"{100 * r['data_over_updt']:.0f}% | {r['samples_per_s']:.1f} | {_fmt(r.get('speedup_over_v0.1'), '.2f', 'x')} |"
-            )
+        lines += table_rows(d["runs"])
         lines.append("")
     return "\n".join(lines).rstrip()
 

@@ -8,8 +8,12 @@ batch of indices plus collation, measured in this process with and without the c
 
 The settings (``--settings``, any subset, in this order by default):
 
-- ``v0.1``: what 0.1.0 ran: LeRobot's own reader (``LEROBOT_TRAJFM_COLUMN_CACHE=off``), one data
-  worker, ``OMP_NUM_THREADS=1`` for the update;
+- ``0.1.0``: 0.1.0 itself: its code (commit ``--baseline_commit``, extracted from this
+  checkout's git history with ``git archive`` and put first on ``PYTHONPATH``, so the same
+  lerobot-train imports the old plugin) with its loader and threads (one worker,
+  ``OMP_NUM_THREADS=1``). Skipped, with a log line, where the package is not a git checkout;
+- ``v0.1``: 0.1.0's loader and threads on today's model code: LeRobot's own reader
+  (``LEROBOT_TRAJFM_COLUMN_CACHE=off``), one data worker, ``OMP_NUM_THREADS=1``;
 - ``cache_1worker_1thread``: the column cache, otherwise as v0.1;
 - ``cache_0workers_2threads``: the column cache, loading in the training process, two threads;
 - ``cache_1worker_2threads``: the column cache, one worker, two threads.
@@ -37,6 +41,7 @@ from pathlib import Path
 import draccus
 
 SETTINGS = {
+    "0.1.0": {"cache": "off", "num_workers": 1, "threads": 1, "code": "baseline"},
     "v0.1": {"cache": "off", "num_workers": 1, "threads": 1},
     "cache_1worker_1thread": {"cache": "auto", "num_workers": 1, "threads": 1},
     "cache_0workers_2threads": {"cache": "auto", "num_workers": 0, "threads": 2},
@@ -56,6 +61,7 @@ class ThroughputConfig:
     loader_batches: int = 20  # batches timed for the data worker's CPU time per batch
     work_dir: Path | None = None  # where the runs go (default: a temporary directory)
     seed: int = 1000
+    baseline_commit: str = "adb97a3"  # the code of the "0.1.0" setting: release 0.1.0 (the last commit before issues 7-10)
     output: Path | None = None
 
 
@@ -113,8 +119,34 @@ def loader_cpu_per_batch(root: Path, batch_size: int, batches: int, cache: str, 
     return (time.process_time() - start) / batches
 
 
-def run_training(cfg: ThroughputConfig, root: Path, name: str, out: Path) -> dict:
-    s = SETTINGS[name]
+def extract_code(commit: str, dest: Path) -> Path | None:
+    """This package's code at ``commit`` (``git archive`` of the checkout it runs from) in
+    ``dest``; None where the package is not inside a git checkout that has the commit."""
+    repo = Path(__file__).resolve().parents[2]
+    if (dest / "lerobot_trajfm").is_dir():
+        return dest
+    probe = subprocess.run(["git", "-C", str(repo), "rev-parse", "--verify", f"{commit}^{{commit}}"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        logging.warning("no git checkout with commit %s at %s: the 0.1.0 baseline is skipped", commit, repo)
+        return None
+    dest.mkdir(parents=True, exist_ok=True)
+    archive = subprocess.run(["git", "-C", str(repo), "archive", commit, "lerobot_trajfm", "lerobot_policy_trajfm.py"], capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive.stdout, check=True)
+    return dest
+
+
+def imported_from(env: dict, cwd: Path) -> str:
+    """Where ``lerobot_trajfm`` is imported from under ``env`` (proves which code ran). Run
+    from ``cwd`` outside any checkout: ``python -c`` puts its working directory first on
+    ``sys.path``, which a console script such as lerobot-train does not."""
+    code = "import lerobot_policy_trajfm, lerobot_trajfm; print(lerobot_trajfm.__file__)"
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True, cwd=cwd
+    ).stdout.strip()
+
+
+def run_training(cfg: ThroughputConfig, root: Path, name: str, out: Path, code: Path | None = None) -> dict:
+    s = {k: v for k, v in SETTINGS[name].items() if k != "code"}
     cmd = [
         _bin("lerobot-train"), "--policy.type=trajfm", f"--policy.preset={cfg.preset}",
         f"--policy.aux_batch_fraction={cfg.aux_batch_fraction}", "--policy.device=cpu", "--policy.push_to_hub=false",
@@ -123,6 +155,10 @@ def run_training(cfg: ThroughputConfig, root: Path, name: str, out: Path) -> dic
         f"--log_freq={cfg.log_freq}", f"--num_workers={s['num_workers']}", f"--seed={cfg.seed}", "--save_checkpoint=false",
     ]  # fmt: skip
     env = _env(OMP_NUM_THREADS=s["threads"], LEROBOT_TRAJFM_COLUMN_CACHE=s["cache"])
+    if code is not None:
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(code), env.get("PYTHONPATH")]))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    package = imported_from(env, out.parent)
     start = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - start
@@ -138,6 +174,7 @@ def run_training(cfg: ThroughputConfig, root: Path, name: str, out: Path) -> dic
     data = statistics.mean(w["data_s"] for w in steady)
     return {
         **s,
+        "code": package,
         "updt_s": updt,
         "data_s": data,
         "samples_per_s": cfg.batch_size / (updt + data),
@@ -167,14 +204,21 @@ def run(cfg: ThroughputConfig) -> dict:
         "runs": {},
     }
     for name in cfg.settings:
+        code = None
+        if SETTINGS[name].get("code") == "baseline":
+            code = extract_code(cfg.baseline_commit, work / f"code_{cfg.baseline_commit}")
+            if code is None:
+                continue
+            result["baseline_commit"] = cfg.baseline_commit
         logging.info("lerobot-train, %s ...", name)
-        result["runs"][name] = run_training(cfg, root, name, work / name)
+        result["runs"][name] = run_training(cfg, root, name, work / name, code)
         r = result["runs"][name]
         logging.info("%s: updt_s %.3f data_s %.3f -> %.1f samples/s", name, r["updt_s"], r["data_s"], r["samples_per_s"])
-    if "v0.1" in result["runs"]:
-        base = result["runs"]["v0.1"]["samples_per_s"]
-        for r in result["runs"].values():
-            r["speedup_over_v0.1"] = r["samples_per_s"] / base
+    for base_name in ("0.1.0", "v0.1"):
+        if base_name in result["runs"]:
+            base = result["runs"][base_name]["samples_per_s"]
+            for r in result["runs"].values():
+                r[f"speedup_over_{base_name}"] = r["samples_per_s"] / base
     print(format_table(result))
     if cfg.output:
         cfg.output.parent.mkdir(parents=True, exist_ok=True)
@@ -189,15 +233,28 @@ def format_table(result: dict) -> str:
         f"steps={c['steps']}, cpu={result['machine']['processor']} x{result['machine']['cpus']}",
         f"data worker CPU per batch: LeRobot reader {loader['lerobot_reader']:.3f} s, column cache {loader['column_cache']:.4f} s",
         "",
-        "| setting | workers | OMP threads | updt_s | data_s | data / updt | samples/s | vs v0.1 |",
-        "|---|---|---|---|---|---|---|---|",
     ]
-    for name, r in result["runs"].items():
+    lines += table_rows(result["runs"])
+    return "\n".join(lines)
+
+
+def table_rows(runs: dict) -> list[str]:
+    """The markdown table of the settings' runs (also used by lerobot-trajfm-benchmark-report)."""
+    lines = [
+        "| setting | workers | OMP threads | updt_s | data_s | data / updt | samples/s | vs 0.1.0 | vs v0.1 |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in runs.items():
         lines.append(
             f"| {name} | {r['num_workers']} | {r['threads']} | {r['updt_s']:.3f} | {r['data_s']:.3f} | "
-            f"{100 * r['data_over_updt']:.0f}% | {r['samples_per_s']:.1f} | {r.get('speedup_over_v0.1', float('nan')):.2f}x |"
+            f"{100 * r['data_over_updt']:.0f}% | {r['samples_per_s']:.1f} | {_ratio(r, '0.1.0')} | {_ratio(r, 'v0.1')} |"
         )
-    return "\n".join(lines)
+    return lines
+
+
+def _ratio(run: dict, base: str) -> str:
+    value = run.get(f"speedup_over_{base}")
+    return "-" if value is None else f"{value:.2f}x"
 
 
 def main() -> None:
