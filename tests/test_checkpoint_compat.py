@@ -69,7 +69,8 @@ def _edited_copy(tmp_path: Path, edit) -> Path:
 
 def test_a_field_missing_from_an_old_config_takes_its_default(tmp_path):
     """What a newer release sees: its new field (here: any field, removed) is absent from config.json."""
-    copy = _edited_copy(tmp_path, lambda c: [c.pop("compile"), c.pop("aux_batch_fraction"), c.pop("ema_min_decay")])
+    assert "compile" not in json.loads((FROZEN / "config.json").read_text())  # added after 0.1.0
+    copy = _edited_copy(tmp_path, lambda c: [c.pop("aux_batch_fraction"), c.pop("ema_min_decay")])
     policy = TrajFMPolicy.from_pretrained(copy).eval()
     defaults = TrajFMConfig()
     assert policy.config.compile is defaults.compile and policy.config.aux_batch_fraction == defaults.aux_batch_fraction

@@ -1,10 +1,10 @@
 """Write the frozen tiny trajfm checkpoint that tests/test_checkpoint_compat.py loads.
 
-The checkpoint under tests/data/frozen_0.1.0/ was written by release 0.1.0 (commit 6b4ac21) and
+The checkpoint under tests/data/frozen_0.1.0/ was written by release 0.1.0 (commit adb97a3) and
 must keep loading, with the same actions, in every later version. Regenerate it only to add a
 checkpoint of a new release (new directory), never to "fix" an old one:
 
-    git archive 6b4ac21 lerobot_trajfm lerobot_policy_trajfm.py | tar -x -C /tmp/rel
+    git archive adb97a3 lerobot_trajfm lerobot_policy_trajfm.py | tar -x -C /tmp/rel
     PYTHONPATH=/tmp/rel .venv/bin/python tests/data/make_frozen_checkpoint.py tests/data/frozen_0.1.0
 
 It holds config.json, model.safetensors (trained and EMA weights after 2 SGD steps),
