@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from lerobot_trajfm.experiments import harness, report
@@ -61,6 +62,9 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
         assert len(cell["episodes"]) == 2 and [e["seed"] for e in cell["episodes"]] == [100000, 100001]
         assert cell["checkpoint_evaluated"] == "last" and cell["wall_clock_s"]["eval_s"] > 0
         assert cell["versions"]["lerobot"] and cell["machine"]["cpus"]
+        held = cell["held_out"]  # 2 demos (seeds 0, 1), 2 evaluation episodes (100000, 100001)
+        assert held["distinct_eval_initial_states"] == 2 and held["eval_states_equal_to_a_demo"] == 0
+        assert cell["demo_seeds"] == [0, 1] and held["min_distance_to_a_demo"] > 0
     # an interrupted cell (no JSON) is redone, a finished one is skipped
     (results / f"{next(iter(status))}.json").unlink()
     calls = []
@@ -72,3 +76,38 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     rows = {r["method"]: r for r in summary["rows"]}
     assert set(rows) == {"trajfm", "consistency_fm"} and rows["consistency_fm"]["trajfm_minus_this_success_pct"]["n_pairs"] == 2
     assert (results / "report.md").exists() and (results / "success.png").stat().st_size > 1000
+
+
+def test_initial_state_comparison_known_values():
+    from lerobot_trajfm.experiments.initial_states import compare_initial_states
+
+    demos = np.array([[0.0, 0.0], [1.0, 0.0]])
+    evals = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 2.0], [1.0, 0.3]])
+    r = compare_initial_states(demos, evals)
+    assert r["eval_initial_states"] == 4 and r["distinct_eval_initial_states"] == 3
+    assert r["eval_states_equal_to_a_demo"] == 2 and r["min_distance_to_a_demo"] == 0.0
+    assert r["median_distance_to_closest_demo"] == pytest.approx(0.15)
+
+
+def test_what_the_seeds_randomise_is_what_is_compared():
+    """assembly-v3 keeps its nut in place and moves its peg: the nut alone would call all seeds
+    equal (the 0.0 mm the main job's old check printed); the random vector tells them apart."""
+    pytest.importorskip("metaworld")
+    from lerobot_trajfm.envs.metaworld_rgbd import MetaworldRGBDEnv
+    from lerobot_trajfm.experiments.initial_states import held_out_report, initial_state_vectors
+
+    env = MetaworldRGBDEnv("assembly-v3", image_size=16, cameras=("corner2",))
+    try:
+        nuts = []
+        for seed in (0, 1):
+            env.reset(seed=seed)
+            nuts.append(env.last_raw_obs[4:7].copy())
+    finally:
+        env.close()
+    assert np.allclose(nuts[0], nuts[1])
+    vectors = initial_state_vectors("assembly-v3", [0, 1, 0])
+    assert not np.allclose(vectors[0], vectors[1]) and np.array_equal(vectors[0], vectors[2])
+    report = held_out_report("assembly-v3", [0, 1], [1, 5, 6])
+    assert report["eval_states_equal_to_a_demo"] == 1 and report["distinct_eval_initial_states"] == 3
+    fr3 = initial_state_vectors("microwave-kettle", [0, 1])
+    assert fr3.shape == (2, 5) and not np.allclose(fr3[0], fr3[1])

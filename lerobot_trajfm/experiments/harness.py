@@ -262,9 +262,14 @@ def _versions() -> dict:
 def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str) -> dict:
     from ..scripts.benchmark import machine
 
+    from ..scripts.main_job import kept_demo_seeds
+    from .initial_states import held_out_report
+
     clouds, data_times = prepare_data(spec, cell.task, work)
     checkpoint, train_s, train_cmd = train(spec, cell, clouds, work, device)
     evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device)
+    demo_seeds = kept_demo_seeds(clouds.parent / "demos_rgbd", cell.task)
+    eval_seeds = [e["seed"] for e in evaluation["episodes"]]
     result = {
         "cell": asdict(cell) | {"name": cell.name},
         "grid": asdict(spec),
@@ -276,6 +281,8 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
         "train_shared_with_earlier_cell": train_s is None,
         "commands": {"train": train_cmd, "eval": eval_cmd},
         "checkpoint_evaluated": "last",
+        "demo_seeds": demo_seeds,
+        "held_out": held_out_report(cell.task, demo_seeds, eval_seeds),
         **evaluation,
     }
     results.mkdir(parents=True, exist_ok=True)

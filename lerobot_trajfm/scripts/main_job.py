@@ -16,8 +16,10 @@ Stages (each one a real LeRobot-style command, printed before it runs):
 3. ``lerobot-train --policy.type=trajfm``: the paper's objective and networks, sized by
    ``--preset`` (``cpu`` = a 5.8 M-parameter UNet) and the speed options below.
 4. ``lerobot-eval --env.type=metaworld_rgbd``: the trained (EMA) policy on episodes whose
-   seeds start at ``eval_seed``; their initial drawer positions are checked to differ from
-   every demo's (the minimum distance is reported).
+   seeds start at ``eval_seed``; what those seeds randomise (object and goal positions, or the
+   FR3 kitchen's layout) is compared with every demo's: the summary's ``held_out`` says how
+   many distinct initial states were evaluated, how many equal a demo's, and the closest
+   distance (:mod:`lerobot_trajfm.experiments.initial_states`).
 
 Everything lands in ``--work_dir``; a summary is printed and written to ``summary.json``
 together with a loss-curve PNG and a PNG of the point clouds the policy sees.
@@ -36,7 +38,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import draccus
-import numpy as np
 
 @dataclass
 class MainJobConfig:
@@ -104,31 +105,6 @@ def is_fr3_kitchen_task(task: str) -> bool:
     return task in TASKS
 
 
-def _initial_states(task: str, seeds: list[int]) -> np.ndarray:
-    """What each seed randomises, as a vector: the drawer position (MetaWorld) or the kettle
-    position and yaw, the microwave's shift and door angle (FR3 kitchen)."""
-    if is_fr3_kitchen_task(task):
-        from ..sim.fr3_kitchen import sample_task
-
-        params = [sample_task(seed) for seed in seeds]
-        return np.array([[*p.kettle_xy, p.kettle_yaw, p.microwave_shift, p.microwave_angle] for p in params])
-    return _initial_drawer_positions(task, seeds)
-
-
-def _initial_drawer_positions(task: str, seeds: list[int]) -> np.ndarray:
-    from ..envs.metaworld_rgbd import MetaworldRGBDEnv
-
-    env = MetaworldRGBDEnv(task, image_size=16, cameras=("corner2",))
-    try:
-        positions = []
-        for seed in seeds:
-            env.reset(seed=seed)
-            positions.append(env.last_raw_obs[4:7].copy())
-        return np.stack(positions)
-    finally:
-        env.close()
-
-
 def _loss_curve(train_log: str, path: Path) -> list[dict]:
     rows = []
     for match in re.finditer(r"step:(\d+\S*) .*? loss:([\d.]+)(.*)", train_log):
@@ -155,7 +131,7 @@ def _loss_curve(train_log: str, path: Path) -> list[dict]:
     return rows
 
 
-def _kept_seeds(demos: Path, task: str) -> list[int]:
+def kept_demo_seeds(demos: Path, task: str) -> list[int]:
     """Seeds of the recorded (kept) demos, from the recorder's summary."""
     recording = json.loads((demos / "meta" / "trajfm_recording.json").read_text())
     entry = recording.get("tasks", {}).get(task, recording)
@@ -249,11 +225,12 @@ def run(cfg: MainJobConfig) -> dict:
         phases = add_phase_summary(eval_dir / "eval_info.json")
     info = json.loads((eval_dir / "eval_info.json").read_text())
     overall = info["overall"]
-    demo_seeds = _kept_seeds(demos, cfg.task)
+    demo_seeds = kept_demo_seeds(demos, cfg.task)
     eval_seeds = list(range(cfg.eval_seed, cfg.eval_seed + cfg.eval_episodes))
-    demo_pos = _initial_states(cfg.task, demo_seeds)
-    eval_pos = _initial_states(cfg.task, eval_seeds)
-    min_dist = float(np.linalg.norm(eval_pos[:, None] - demo_pos[None], axis=-1).min())
+    from ..experiments.initial_states import held_out_report
+
+    held_out = held_out_report(cfg.task, demo_seeds, eval_seeds)
+    min_dist = held_out["min_distance_to_a_demo"]
 
     from .show_point_clouds import ShowPointCloudsConfig, from_dataset, plot_point_clouds
 
@@ -268,7 +245,7 @@ def run(cfg: MainJobConfig) -> dict:
         "n_episodes": overall["n_episodes"],
         "eval_seeds": [eval_seeds[0], eval_seeds[-1]],
         "demo_seeds": demo_seeds,
-        "min_distance_eval_to_demo_initial_state": min_dist,  # m (MetaWorld drawer) / mixed units (FR3)
+        "held_out": held_out,  # lerobot_trajfm.experiments.initial_states: what the seeds randomise
         "times_s": {k: round(v, 1) for k, v in times.items()},
         "final_losses": curve[-1] if curve else None,
         "checkpoint": str(checkpoint),
@@ -285,8 +262,9 @@ def run(cfg: MainJobConfig) -> dict:
                 f"== trajfm main job: {cfg.task} ==",
                 f"success rate      {overall['pc_success']:.1f}% over {overall['n_episodes']} episodes "
                 f"(seeds {eval_seeds[0]}-{eval_seeds[-1]}; demos used seeds {demo_seeds[0]}-{demo_seeds[-1]}, "
-                + (f"closest initial state {min_dist:.3f} away in (kettle x, y, yaw, microwave shift, door angle))"
-                   if fr3 else f"closest initial drawer position {1000 * min_dist:.1f} mm away)"),
+                + f"{held_out['eval_states_equal_to_a_demo']} of {held_out['distinct_eval_initial_states']} distinct initial "
+                f"states equal a demo's; closest {min_dist:.4f} away in "
+                + ("(kettle x, y, yaw, microwave shift, door angle))" if fr3 else "the task's randomised positions, m)"),
                 *([f"phases            S1 {phases['s1_pc']:.1f}%, S2 given S1 {phases['s2_given_s1_pc']:.1f}%, "
                    f"overall {phases['overall_pc']:.1f}%"] if phases else []),
                 f"mean reward       {overall['avg_sum_reward']:.1f} (sum per episode), max {overall.get('avg_max_reward', float('nan')):.2f}",
