@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from lerobot_trajfm.policy.configuration_trajfm import TrajFMConfig
@@ -21,8 +22,10 @@ def test_toy_objectives_are_the_papers_terms():
     assert weights == c.loss_weights
 
 
-def test_toy_run_writes_json_and_png_and_errors_shrink_with_steps(tmp_path):
-    cfg = toy.ToyConfig(output_dir=tmp_path, seeds=[0], train_steps=20, steps=[1, 4, 16], reference_steps=64, eval_samples=100)
+@pytest.mark.parametrize("conditional", [True, False])
+def test_toy_run_writes_json_and_png_and_errors_shrink_with_steps(tmp_path, conditional):
+    cfg = toy.ToyConfig(output_dir=tmp_path, seeds=[0], train_steps=20, steps=[1, 4, 16], reference_steps=64,
+                        eval_samples=100, conditional=conditional)  # fmt: skip
     result = toy.run(cfg)
     saved = json.loads((tmp_path / "toy_integration_error.json").read_text())
     assert saved["runs"].keys() == {"consistency_fm", "trajfm"}

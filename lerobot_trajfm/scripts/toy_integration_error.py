@@ -2,13 +2,22 @@
 
     lerobot-trajfm-toy-integration-error --output_dir=docs/results/toy_integration_error
 
-A small MLP velocity field v(x, t) on 2-D data (8 Gaussians on a circle, x0 ~ N(0, I)) is
+A small MLP velocity field v(x, t, c) on 2-D data (8 Gaussians on a circle, x0 ~ N(0, I)) is
 trained with the paper's objectives from :mod:`lerobot_trajfm.core.objectives` (plain torch,
 the same functions the policy trains with, weights and hyper-parameters from
 :class:`~lerobot_trajfm.TrajFMConfig`'s paper defaults):
 
 - ``consistency_fm``: L_CFM alone (FlowPolicy's objective);
 - ``trajfm``: eq. (12), L_CFM + L_rect + L_multistep + L_vel + L_action.
+
+Two settings (``--conditional``):
+
+- ``true`` (default), policy-like: the condition c (one-hot) names the Gaussian, so the target
+  given c is unimodal, as an action given an observation nearly is for a robot policy;
+- ``false``: no condition, the target is the 8-mode mixture. Then L_action (an x0 -> x1
+  rollout of a random pair must land on that x1) and L_multistep regress onto pairs a
+  deterministic field cannot reproduce (their optimum pulls towards the mixture's mean), which
+  the policy setting does not have. The setting is kept because it shows that.
 
 Then each field is integrated from the same held-out x0 with Euler and RK4 at several step
 counts. The *integration error* at N steps is the mean distance of the end point to the same
@@ -57,24 +66,25 @@ class ToyConfig:
     eval_samples: int = 2000
     eval_seed: int = 12345  # held-out x0, distinct from the training draws
     threads: int = 1  # torch threads: a 128-wide MLP gains nothing from more, and shares a core badly
+    conditional: bool = True  # the field sees which Gaussian (policy-like); False: the 8-mode mixture
 
 
 class ToyVelocity(nn.Module):
-    """v(x, t): an MLP on [x, sin/cos features of t]."""
+    """v(x, t, c): an MLP on [x, sin/cos features of t, condition c (may be 0-d)]."""
 
-    def __init__(self, dim: int = 2, hidden: int = 128, time_features: int = 8):
+    def __init__(self, dim: int = 2, hidden: int = 128, time_features: int = 8, cond_dim: int = 0):
         super().__init__()
         self.register_buffer("freqs", math.pi * torch.arange(1, time_features + 1, dtype=torch.float32))
         self.net = nn.Sequential(
-            nn.Linear(dim + 2 * time_features, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
+            nn.Linear(dim + 2 * time_features + cond_dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
             nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, dim),
         )  # fmt: skip
 
-    def forward(self, x: Tensor, t: Tensor) -> Tensor:
-        """x (N, H, D) or (N, D), t (N,) -> same shape as x."""
+    def forward(self, x: Tensor, t: Tensor, c: Tensor) -> Tensor:
+        """x (N, H, D) or (N, D), t (N,), c (N, cond_dim) -> same shape as x."""
         flat = x.reshape(x.shape[0], -1)
         angle = t[:, None] * self.freqs[None]
-        out = self.net(torch.cat([flat, torch.sin(angle), torch.cos(angle)], dim=-1))
+        out = self.net(torch.cat([flat, torch.sin(angle), torch.cos(angle), c], dim=-1))
         return out.reshape(x.shape)
 
 
@@ -83,10 +93,13 @@ def mode_centres(modes: int) -> Tensor:
     return 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], dim=-1)
 
 
-def sample_data(n: int, cfg: ToyConfig, generator: torch.Generator) -> Tensor:
+def sample_data(n: int, cfg: ToyConfig, generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
+    """(x1 (n, 2), condition (n, modes or 0), mode index (n,))."""
     centres = mode_centres(cfg.modes)
     pick = torch.randint(0, cfg.modes, (n,), generator=generator)
-    return centres[pick] + cfg.mode_std * torch.randn(n, 2, generator=generator)
+    x1 = centres[pick] + cfg.mode_std * torch.randn(n, 2, generator=generator)
+    cond = nn.functional.one_hot(pick, cfg.modes).float() if cfg.conditional else torch.zeros(n, 0)
+    return x1, cond, pick
 
 
 def toy_objectives(x0: Tensor, x1: Tensor, objective: str, c, generator: torch.Generator) -> tuple[dict, dict]:
@@ -114,14 +127,15 @@ def train_field(cfg: ToyConfig, objective: str, seed: int) -> tuple[ToyVelocity,
     paper = TrajFMConfig()
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
-    field_ = ToyVelocity(hidden=cfg.hidden)
+    field_ = ToyVelocity(hidden=cfg.hidden, cond_dim=cfg.modes if cfg.conditional else 0)
     optimizer = torch.optim.Adam(field_.parameters(), lr=cfg.lr)
     start = time.perf_counter()
     for _ in range(cfg.train_steps):
-        x1 = sample_data(cfg.batch_size, cfg, generator)[:, None]  # (B, H=1, D=2): the objectives' layout
+        x1, cond, _ = sample_data(cfg.batch_size, cfg, generator)
+        x1 = x1[:, None]  # (B, H=1, D=2): the objectives' layout
         x0 = torch.randn(x1.shape, generator=generator)
         terms, weights = toy_objectives(x0, x1, objective, paper, generator)
-        values = obj.evaluate_objectives(terms, lambda x, t, row: field_(x, t))
+        values = obj.evaluate_objectives(terms, lambda x, t, row: field_(x, t, cond[row]))
         loss = obj.total_loss(values, weights)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -131,18 +145,27 @@ def train_field(cfg: ToyConfig, objective: str, seed: int) -> tuple[ToyVelocity,
 
 @torch.inference_mode()
 def integration_errors(field_: ToyVelocity, cfg: ToyConfig) -> dict:
-    x0 = torch.randn(cfg.eval_samples, 2, generator=torch.Generator().manual_seed(cfg.eval_seed))
-    reference = integrate(field_, x0, method="rk4", num_steps=cfg.reference_steps)
+    g = torch.Generator().manual_seed(cfg.eval_seed)
+    _, cond, pick = sample_data(cfg.eval_samples, cfg, g)
+    x0 = torch.randn(cfg.eval_samples, 2, generator=g)
+    fn = lambda x, t: field_(x, t, cond)  # noqa: E731
+    reference = integrate(fn, x0, method="rk4", num_steps=cfg.reference_steps)
     centres = mode_centres(cfg.modes)
-    out = {"reference_to_data": float(torch.cdist(reference, centres).min(dim=1).values.mean())}
+
+    def to_data(end: Tensor) -> float:  # conditional: to the named mode's centre; else to the nearest
+        if cfg.conditional:
+            return float((end - centres[pick]).norm(dim=1).mean())
+        return float(torch.cdist(end, centres).min(dim=1).values.mean())
+
+    out = {"reference_to_data": to_data(reference)}
     for method in ("euler", "rk4"):
         rows = []
         for n in cfg.steps:
-            end = integrate(field_, x0, method=method, num_steps=n)
+            end = integrate(fn, x0, method=method, num_steps=n)
             rows.append({
                 "steps": n, "nfe": n * NFE_PER_STEP[method],
                 "integration_error": float((end - reference).norm(dim=1).mean()),
-                "distance_to_data": float(torch.cdist(end, centres).min(dim=1).values.mean()),
+                "distance_to_data": to_data(end),
             })  # fmt: skip
         out[method] = rows
     return out
@@ -167,7 +190,8 @@ def plot(result: dict, path: Path) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("network evaluations (NFE)")
     ax.set_ylabel(f"integration error vs RK4-{result['config']['reference_steps']} of the same field")
-    ax.set_title(f"toy: 8 Gaussians, {len(result['config']['seeds'])} training seeds (band: min-max)", fontsize=9)
+    setting = "conditional (policy-like)" if result["config"]["conditional"] else "unconditional mixture"
+    ax.set_title(f"toy: 8 Gaussians, {setting}, {len(result['config']['seeds'])} training seeds (band: min-max)", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
