@@ -25,7 +25,7 @@ from .scene import make_renderer, opencv_to_mujoco_camera  # noqa: I001  (first:
 import mink
 import mujoco
 
-from ..geometry.poses import make_pose
+from ..geometry.poses import make_pose, rotvec_from_matrix
 from ..robots.embodiments import Embodiment
 
 TOOL_SITE = "tool"
@@ -202,7 +202,7 @@ class TabletopScene:
         q_arm = self._configuration.q[self._arm_qpos].copy()
         reached = self.tool_pose_of(q_arm)
         position = float(np.linalg.norm(reached[:3, 3] - target[:3, 3]))
-        rotation = float(np.linalg.norm(_rotvec(target[:3, :3] @ reached[:3, :3].T)))
+        rotation = float(np.linalg.norm(rotvec_from_matrix(target[:3, :3] @ reached[:3, :3].T)))
         return q_arm, position, rotation
 
     # ----- rendering -----
@@ -242,12 +242,6 @@ class TabletopScene:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-
-def _rotvec(rotation: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(rotation).as_rotvec()
 
 
 __all__ = ["PALM_GROUP", "TOOL_SITE", "TabletopScene", "build_tabletop_spec"]
