@@ -15,11 +15,15 @@ import pytest
 import lerobot_trajfm  # noqa: F401  (registers robots, envs, policy)
 from lerobot_trajfm.geometry.pointcloud import backproject, transform_points
 from lerobot_trajfm.robots import ActionError, ActionLimitError
-from lerobot_trajfm.sim.expert import run_expert
+from lerobot_trajfm.sim.expert import Plan, check_plan, run_expert, segment
 from lerobot_trajfm.sim.fr3_kitchen import FR3KitchenSim, sample_task
 
 BIN = Path(sys.executable).parent
 EXPERT_SEEDS = (0, 2, 8)  # fixed seeds (docs/fr3_expert_50_seeds.json has its rate over 50 seeds)
+# Seeds where a straight-line plan makes the arm lag behind its command (48: a wrist flip on the
+# way to the door handle; 21: the elbow fully stretched on the way to the kettle), so the
+# expert's catch-up actions jumped by 2-4 cm/step before plans were checked with the IK.
+LAGGING_SEEDS = (21, 48)
 MAX_TRANSLATION_CHANGE = 0.005  # m/step per step
 MAX_ROTATION_CHANGE = 0.03  # rad/step per step
 
@@ -54,7 +58,7 @@ def test_task_randomisation_is_seeded_and_wide():
     assert np.ptp([sample_task(s).kettle_yaw for s in range(50)]) > 0.6
 
 
-@pytest.mark.parametrize("seed", EXPERT_SEEDS)
+@pytest.mark.parametrize("seed", EXPERT_SEEDS + LAGGING_SEEDS)
 def test_expert_solves_both_phases_smoothly(sim, seed):
     result = run_expert(sim, seed)
     assert result["s1"] and result["success"], {k: v for k, v in result.items() if k != "actions"}
@@ -65,6 +69,37 @@ def test_expert_solves_both_phases_smoothly(sim, seed):
     # few mm / hundredths of a rad from one step to the next; only the gripper command switches)
     change = np.abs(np.diff(actions, axis=0))
     assert change[:, :3].max() < MAX_TRANSLATION_CHANGE and change[:, 3:6].max() < MAX_ROTATION_CHANGE, change.max(0)
+
+
+def test_check_plan_measures_what_the_ik_can_follow_and_changes_nothing(sim):
+    sim.reset(3)
+    start = sim.commanded_pose
+    q_before = sim.ik.configuration.q.copy()
+    near = start.copy()
+    near[:3, 3] += [0.05, 0.0, -0.03]  # 6 cm, well inside the workspace
+    far = start.copy()
+    far[:3, 3] += [1.5, 0.0, 0.0]  # 1.5 m further: out of the arm's reach
+    reachable, unreachable = Plan(start), Plan(start)
+    reachable.add(segment(start, near), 0.0)
+    unreachable.add(segment(start, far), 0.0)
+    ok, bad = check_plan(sim, reachable), check_plan(sim, unreachable)
+    assert ok.position_error < 2e-3 and ok.collisions == 0, ok
+    assert bad.position_error > 0.3, bad  # the arm stretches out to ~0.85 m from its shoulder
+    assert ok.cost < bad.cost
+    np.testing.assert_array_equal(sim.ik.configuration.q, q_before)  # a what-if: the IK is restored
+
+
+def test_arm_collisions_counts_the_kettle_only_when_asked(sim):
+    sim.reset(3)
+    base_inv = np.linalg.inv(sim.base_pose())
+    kettle = (base_inv @ np.append(sim.kettle_pose()[:3], 1.0))[:3] + [0.0, 0.0, 0.12]  # inside the kettle's body
+    target = sim.commanded_pose
+    target[:3, 3] = kettle
+    q = sim.ik.solve(target, iterations=200)
+    assert np.linalg.norm(sim.ik.tcp_pose_of(q)[:3, 3] - kettle) < 0.01
+    assert sim.arm_collisions(q) == 0
+    assert sim.arm_collisions(q, kettle=True) > 0
+    assert sim.arm_collisions(sim.ik.q_arm) == 0  # the start pose touches nothing
 
 
 @pytest.mark.parametrize("camera", ["agentview", "eye_in_hand"])

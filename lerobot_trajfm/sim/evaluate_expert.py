@@ -8,7 +8,8 @@ Runs :func:`lerobot_trajfm.sim.expert.run_expert` on seeds ``seed .. seed + num_
 overall success (S1 then S2, the kettle placed and left alone for 1 s), the steps at which
 they were reached, the final door angle and kettle pose, and the smoothness of the actions:
 the largest action and the largest change of the action between consecutive steps
-(translation m/step, rotation rad/step, gripper), next to the robot's per-step limits.
+(translation m/step, rotation rad/step, gripper), next to the robot's per-step limits, and
+how far the robot's IK falls behind each executed phase plan (:func:`~.expert.check_plan`).
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ def evaluate(cfg: EvaluateExpertConfig) -> dict:
                 "seed": seed, "s1": bool(r["s1"]), "success": bool(r["success"]), "steps": int(r["steps"]),
                 "s1_step": r["s1_step"], "s2_step": r["s2_step"], "microwave_angle": round(r["microwave_angle"], 4),
                 "kettle_pose": [round(v, 4) for v in r["kettle_pose"]], **smoothness(r["actions"]),
+                "plan_ik_error_m": {phase: round(c.position_error, 4) for phase, c in r["plan_checks"].items()},
             })  # fmt: skip
     finally:
         sim.close()
@@ -81,6 +83,7 @@ def evaluate(cfg: EvaluateExpertConfig) -> dict:
         "failed_seeds": [e["seed"] for e in episodes if not e["success"]],
         "mean_steps_successful": float(np.mean([e["steps"] for e in episodes if e["success"]])) if ok else None,
         "largest_action_change_over_all_seeds": worst_change,
+        "largest_plan_ik_error_m": max(max(e["plan_ik_error_m"].values()) for e in episodes),
         "action_limits": {"translation_m_per_axis": float(FRANKA_FR3.action_high[0]),
                           "rotation_rad_per_axis": float(FRANKA_FR3.action_high[3])},  # fmt: skip
         "wall_clock_s": round(wall, 1),

@@ -12,32 +12,50 @@ kettle pose): privileged information, as for MetaWorld's scripted policies. Betw
 waypoints the commanded TCP pose follows minimum-jerk profiles (zero velocity and
 acceleration at every waypoint, so the actions change smoothly); the action of a step is the
 delta between consecutive commanded poses, always well inside the robot's per-step limits.
-Deterministic: the same scene gives the same actions.
+
+A plan is only smooth on the robot if the robot's IK can follow it: where it cannot (a
+joint at its limit, a wrist flip), the arm lags behind the command and the expert's
+catch-up actions jump. So each phase is planned as a few candidates (finger order, hand
+pitch, how far the hand turns with the door, straight lines in Cartesian or in joint space
+to the pre-grasp pose, a via point nearer the base) and every candidate is run through the
+robot's own differential IK before a step is taken (:func:`check_plan`); the expert
+executes the one the IK follows most closely without running the arm into the kitchen,
+the kettle or itself (:func:`best_plan`). Deterministic: the same scene gives the same
+actions.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..geometry.poses import delta_action, invert, make_pose, rotation_z
 from ..robots.embodiments import FRANKA_FR3
-from .fr3_kitchen import KETTLE_GOAL, FR3KitchenSim
+from .fr3_kitchen import HOME_Q, KETTLE_GOAL, FR3KitchenSim
+from .scene import fr3_to_kitchen
 
 LINEAR_SPEED = 0.014  # mean m / step of a free-space segment (0.28 m/s)
 APPROACH_SPEED = 0.007  # mean m / step near contact
 CARRY_SPEED = 0.010  # mean m / step with the kettle
 ANGULAR_SPEED = 0.06  # mean rad / step
+JOINT_SPEED = 0.035  # mean rad / step of the fastest joint in a joint-space move (0.7 rad/s)
 DOOR_TARGET = -0.85  # rad: past the kitchen's goal (-0.75)
 KETTLE_HANDLE_HEIGHT = 0.259  # handle centre above the kettle's origin (kettle_site)
-DOOR_PITCH = np.deg2rad(30.0)  # hand pitch below horizontal when grasping the door handle
+DOOR_PITCHES = np.deg2rad([30.0, 20.0])  # candidate hand pitches below horizontal at the door handle
+DOOR_FOLLOW = (1.0, 0.5)  # candidate fractions of the door's turn the hand follows while pulling
+DOOR_CLEAR_HEIGHT = 0.22  # m: the hand's climb after leaving the door, before the kettle
 KETTLE_PITCH = np.deg2rad(62.0)  # hand pitch from pointing down when grasping the kettle
 RELEASE_SHIFT = 0.006  # m: how far the hand moves the lower finger off the handle after letting go
 KETTLE_AZIMUTHS = np.deg2rad([0.0, 35.0, -35.0])  # candidate directions of that pitch (0: towards the robot)
 KETTLE_LIFT = 0.06  # m above the stove while carrying
+VIA_NEAR = 0.8  # the "via_near" point's horizontal distance from the base, relative to the straight line's midpoint
 HANDLE_IN_DOOR = np.array([0.475, -0.108, 0.0])  # microhandle_site in the door's frame
+IK_HOME = fr3_to_kitchen(HOME_Q)  # joint-space moves go to the IK solution found from here (not from the seed's start)
+POINTING_DOWN = np.stack([np.cross([0.0, 1.0, 0.0], [0.0, 0.0, -1.0]), [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], axis=1)
 
 
 def min_jerk(s: np.ndarray) -> np.ndarray:
@@ -54,31 +72,153 @@ def segment(start: np.ndarray, end: np.ndarray, *, speed: float = LINEAR_SPEED, 
     return [make_pose(slerp(si).as_matrix(), start[:3, 3] + si * (end[:3, 3] - start[:3, 3])) for si in s]
 
 
+@dataclass(frozen=True)
+class PlanStep:
+    pose: np.ndarray  # commanded TCP pose (base frame)
+    gripper: float
+    collide: bool = True  # check the arm against the kitchen here (off where contact is intended)
+    microwave_angle: float | None = None  # the door's angle at this step, where the plan moves it
+    avoid_kettle: bool = False  # count the kettle as an obstacle here too (moves towards it)
+
+
+class Plan:
+    """The commanded TCP poses and gripper commands of one phase, from the pose it starts at."""
+
+    def __init__(self, start: np.ndarray) -> None:
+        self.start = start
+        self.steps: list[PlanStep] = []
+
+    @property
+    def last(self) -> np.ndarray:
+        return self.steps[-1].pose if self.steps else self.start
+
+    def add(self, poses: list[np.ndarray], gripper: float, **kw) -> None:
+        self.steps.extend(PlanStep(p, gripper, **kw) for p in poses)
+
+    def hold(self, steps: int, gripper: float, **kw) -> None:
+        self.add([self.last] * steps, gripper, **kw)
+
+    def go(self, pose: np.ndarray, gripper: float, speed: float = LINEAR_SPEED, **kw) -> None:
+        self.add(segment(self.last, pose, speed=speed), gripper, **kw)
+
+    def go_joints(self, sim: FR3KitchenSim, pose: np.ndarray, gripper: float, *, solve_from: np.ndarray | None = None, **kw) -> None:
+        """To ``pose`` along a straight line in joint space (:func:`joint_segment`) from where
+        the IK will be when the plan so far has run, to the IK solution found from
+        ``solve_from`` (default: from there)."""
+        q_from = plan_end_joints(sim, self)
+        q_to = sim.ik.solve_from(q_from if solve_from is None else solve_from, pose)
+        self.add(joint_segment(sim, q_from, q_to), gripper, **kw)
+
+
+@dataclass(frozen=True)
+class PlanCheck:
+    """How well the robot's own differential IK (:mod:`.ik`) follows a plan, step by step."""
+
+    position_error: float  # largest distance of the IK's TCP from the commanded TCP (m)
+    rotation_error: float  # largest angle between them (rad)
+    collisions: int  # checked steps at which the arm would touch the kitchen
+    joint_margin: float  # smallest distance of a joint from its limit (rad)
+    complete: bool = True  # False: the check gave up part-way (the cost is a lower bound)
+
+    @property
+    def cost(self) -> float:
+        """Lower is better: 1 cm of tracking error ~ 0.2 rad ~ 1 rad of joint margin; each
+        colliding step counts as 5 cm."""
+        return self.position_error + 0.05 * self.rotation_error + 0.05 * self.collisions - 0.01 * min(self.joint_margin, 1.0)
+
+
+def _rollout(sim: FR3KitchenSim, plan: Plan):
+    """Yield (step, IK joints, IK TCP pose) for each plan step, the IK restored afterwards."""
+    ik = sim.ik
+    saved = ik.configuration.q.copy()
+    try:
+        for step in plan.steps:
+            q = ik.step(step.pose)
+            yield step, q, ik.tcp_pose()
+    finally:
+        ik.configuration.update(saved)
+
+
+def check_plan(sim: FR3KitchenSim, plan: Plan, *, collision_every: int = 3, give_up_above: float = np.inf) -> PlanCheck:
+    """Run ``plan`` through the simulation's differential IK, one IK step per control step as
+    :meth:`FR3KitchenSim.step` does, from the IK's present configuration (restored afterwards).
+    The commanded poses reach the IK unchanged as long as the arm keeps within
+    ``COMMAND_WINDUP`` of them, so this is what the robot will be asked to do: a plan the IK
+    cannot follow is one the arm can follow only by lagging behind, which makes the expert's
+    catch-up actions jump.
+
+    The cost only grows along the plan, so the check stops as soon as it exceeds
+    ``give_up_above`` (the best candidate's so far): the result then says so
+    (``complete=False``) and its cost is a lower bound."""
+    lower, upper = sim.ik.model.jnt_range[:7, 0], sim.ik.model.jnt_range[:7, 1]
+    position = rotation = 0.0
+    margin = np.inf
+    collisions = 0
+    for i, (step, q, tcp) in enumerate(_rollout(sim, plan)):
+        position = max(position, float(np.linalg.norm(tcp[:3, 3] - step.pose[:3, 3])))
+        rotation = max(rotation, float(np.linalg.norm(Rotation.from_matrix(tcp[:3, :3] @ step.pose[:3, :3].T).as_rotvec())))
+        margin = min(margin, float(np.min(np.minimum(q - lower, upper - q))))
+        if step.collide and i % collision_every == 0:
+            collisions += sim.arm_collisions(q, microwave_angle=step.microwave_angle, kettle=step.avoid_kettle) > 0
+        if PlanCheck(position, rotation, collisions, margin).cost > give_up_above:
+            return PlanCheck(position, rotation, collisions, margin, complete=False)
+    return PlanCheck(position, rotation, collisions, margin)
+
+
+def plan_end_joints(sim: FR3KitchenSim, plan: Plan) -> np.ndarray:
+    """The IK's arm joints once ``plan`` has run (its present ones for an empty plan)."""
+    q = sim.ik.q_arm
+    for _, q, _ in _rollout(sim, plan):
+        pass
+    return q
+
+
+def joint_segment(sim: FR3KitchenSim, q_from: np.ndarray, q_to: np.ndarray, *, speed: float = JOINT_SPEED, min_steps: int = 4) -> list[np.ndarray]:
+    """TCP poses along a minimum-jerk straight line in joint space from ``q_from`` (excluded)
+    to ``q_to`` (included): for moves in free space, where a straight line of the hand can
+    take the arm through a wrist flip or into a joint limit while the joints' own line
+    cannot. No joint moves faster than ``speed`` rad/step on average, nor the hand faster than
+    the Cartesian segments."""
+    start, end = sim.ik.tcp_pose_of(q_from), sim.ik.tcp_pose_of(q_to)
+    cartesian = len(segment(start, end, min_steps=min_steps))
+    steps = max(cartesian, int(np.ceil(np.max(np.abs(q_to - q_from)) / speed)))
+    return [sim.ik.tcp_pose_of(q_from + si * (q_to - q_from)) for si in min_jerk(np.arange(1, steps + 1) / steps)]
+
+
+def best_plan(sim: FR3KitchenSim, plans: list[Plan]) -> Plan:
+    """The candidate the IK follows best (:func:`check_plan`); ties go to the first."""
+    best, best_cost = plans[0], np.inf
+    for plan in plans:
+        cost = check_plan(sim, plan, give_up_above=best_cost).cost
+        if cost < best_cost:
+            best, best_cost = plan, cost
+    return best
+
+
 class MicrowaveKettleExpert:
-    """``act(sim)`` returns the next 7-d action; ``phase`` says where it is."""
+    """``act(sim)`` returns the next 7-d action; ``phase`` says where it is.
+
+    Each phase is planned when it starts, as a few candidate plans (hand orientations and
+    via points) that differ only in how the arm gets there; the expert executes the one that
+    the robot's IK follows best, with fewest contacts with the kitchen (:func:`best_plan`)."""
 
     def __init__(self) -> None:
-        self.queue: deque = deque()
+        self.queue: deque[PlanStep] = deque()
         self.phase = "start"
-        self._last = None
+        self.checks: dict[str, PlanCheck] = {}  # the executed plan's check, per phase
 
     def reset(self) -> None:
         self.queue.clear()
         self.phase = "start"
-        self._last = None
+        self.checks = {}
+
+    def _execute(self, sim: FR3KitchenSim, plans: list[Plan]) -> None:
+        plan = best_plan(sim, plans)
+        self.checks[self.phase] = check_plan(sim, plan)
+        self.queue.extend(plan.steps)
 
     # ----- planning -----
-    def _add(self, poses: list[np.ndarray], gripper: float) -> None:
-        self.queue.extend((p, gripper) for p in poses)
-        self._last = poses[-1] if poses else self._last
-
-    def _hold(self, steps: int, gripper: float) -> None:
-        self.queue.extend((self._last, gripper) for _ in range(steps))
-
-    def _go(self, pose: np.ndarray, gripper: float, speed: float = LINEAR_SPEED) -> None:
-        self._add(segment(self._last, pose, speed=speed), gripper)
-
-    def _plan_microwave(self, sim: FR3KitchenSim) -> None:
+    def _microwave_plans(self, sim: FR3KitchenSim) -> list[Plan]:
         base_inv = invert(sim.base_pose())
         m, d = sim.model, sim.data
         door = m.body("microdoorroot").id
@@ -87,30 +227,41 @@ class MicrowaveKettleExpert:
         handle = door_pose[:3, :3] @ HANDLE_IN_DOOR + hinge
         outward = -door_pose[:3, 1]  # the door's front (its local -y), horizontal
         along = door_pose[:3, 0]  # along the door, horizontal
-        # approach: into the door, pitched down by DOOR_PITCH (the handle is below the arm's
-        # base: a horizontal hand there needs the shoulder at its limit)
-        z = np.cos(DOOR_PITCH) * -outward + np.sin(DOOR_PITCH) * np.array([0.0, 0.0, -1.0])
-        y = along  # fingers close along the door plane, across the vertical handle
-        rotations = [np.stack([np.cross(sign * y, z), sign * y, z], axis=1) for sign in (1.0, -1.0)]
-        pre = handle - 0.13 * z
-        grasp = make_pose(self._most_reachable(sim, rotations, lambda r: [make_pose(r, pre), make_pose(r, handle)]), handle)
-        self._go(make_pose(grasp[:3, :3], pre), 0.0)
-        self._go(grasp, 0.0, APPROACH_SPEED)
-        self._hold(8, 1.0)
         angle0 = sim.microwave_angle()
         steps = int(np.ceil(abs(DOOR_TARGET - angle0) * np.linalg.norm(handle[:2] - hinge[:2]) / APPROACH_SPEED / 1.3))
-        for s in min_jerk(np.arange(1, steps + 1) / steps):
-            turn = rotation_z(s * (DOOR_TARGET - angle0))
-            self._add([make_pose(turn @ grasp[:3, :3], hinge + turn @ (handle - hinge))], 1.0)
-        self._hold(6, 0.0)
-        pulled = self._last
-        backed = make_pose(pulled[:3, :3], pulled[:3, 3] - 0.15 * pulled[:3, 2])  # back along the approach
-        self._go(backed, 0.0, APPROACH_SPEED)
-        # up and clear of the open door, the hand turning to point down, before the kettle
-        down = np.stack([np.cross([0.0, 1.0, 0.0], [0.0, 0.0, -1.0]), [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], axis=1)
-        self._go(make_pose(down, backed[:3, 3] + np.array([0.0, 0.0, 0.22])), 0.0)
+        plans = []
+        # Candidates: the two symmetric finger orders (a half turn of the wrist apart: it
+        # decides whether joint 7 runs into its limit), the hand's pitch below horizontal (the
+        # handle is below the arm's base: a horizontal hand there needs the shoulder at its
+        # limit), and how much of the door's turn the hand follows about the vertical handle
+        # (the fingers hold the handle either way; following it fully runs the wrist out of
+        # reach for doors close to the robot).
+        for sign, pitch, follow, staging in itertools.product((1.0, -1.0), DOOR_PITCHES, DOOR_FOLLOW, ("cartesian", "joints")):
+            z = np.cos(pitch) * -outward + np.sin(pitch) * np.array([0.0, 0.0, -1.0])
+            y = sign * along  # fingers close along the door plane, across the vertical handle
+            grasp_rot = np.stack([np.cross(y, z), y, z], axis=1)
+            plan = Plan(sim.commanded_pose)
+            if staging == "joints":  # a straight line in joint space to the IK solution from the home pose
+                plan.go_joints(sim, make_pose(grasp_rot, handle - 0.13 * z), 0.0, solve_from=IK_HOME)
+            else:
+                plan.go(make_pose(grasp_rot, handle - 0.13 * z), 0.0)
+            plan.go(make_pose(grasp_rot, handle), 0.0, APPROACH_SPEED, collide=False)
+            plan.hold(8, 1.0, collide=False)
+            for s in min_jerk(np.arange(1, steps + 1) / steps):
+                turn = s * (DOOR_TARGET - angle0)
+                pose = make_pose(rotation_z(follow * turn) @ grasp_rot, hinge + rotation_z(turn) @ (handle - hinge))
+                plan.add([pose], 1.0, collide=False)
+            plan.hold(6, 0.0, collide=False)
+            pulled = plan.last
+            # back off along the approach, then up and clear of the open door, the hand turning
+            # to point down, before the kettle
+            backed = make_pose(pulled[:3, :3], pulled[:3, 3] - 0.15 * pulled[:3, 2])
+            plan.go(backed, 0.0, APPROACH_SPEED, microwave_angle=DOOR_TARGET)
+            plan.go(make_pose(POINTING_DOWN, backed[:3, 3] + [0.0, 0.0, DOOR_CLEAR_HEIGHT]), 0.0, microwave_angle=DOOR_TARGET)
+            plans.append(plan)
+        return plans
 
-    def _plan_kettle(self, sim: FR3KitchenSim) -> None:
+    def _kettle_plans(self, sim: FR3KitchenSim) -> list[Plan]:
         base = sim.base_pose()
         base_inv = invert(base)
         kettle = sim.kettle_pose()
@@ -127,81 +278,62 @@ class MicrowaveKettleExpert:
         away = np.cross([0.0, 0.0, 1.0], bar)  # horizontal, across the bar
         if away @ (handle * np.array([1.0, 1.0, 0.0])) < 0:  # pointing away from the robot
             away = -away
-        lift = np.array([0.0, 0.0, KETTLE_LIFT])
         # In transport the hand turns about the vertical by the kettle's yaw error, so that the
         # kettle arrives with the goal's orientation (the kitchen's 7-d test counts the
-        # quaternion: a kettle kept at a randomised yaw of 0.5 rad fails it). Of the candidate
-        # grasps (pitch azimuths, each with the two symmetric finger orders), take the one that
-        # is reachable with most joint margin, at the grasp and above and on the burner, without
-        # running the arm into the kitchen.
+        # quaternion: a kettle kept at a randomised yaw of 0.5 rad fails it).
         goal_rot = base_inv[:3, :3] @ Rotation.from_quat([*KETTLE_GOAL[4:], KETTLE_GOAL[3]]).as_matrix()
         turn = np.arctan2(goal_rot[1, 0], goal_rot[0, 0]) - np.arctan2(k_rot[1, 0], k_rot[0, 0])
         turn = rotation_z((turn + np.pi) % (2 * np.pi) - np.pi)
-        rotations = []
-        for azimuth in KETTLE_AZIMUTHS:
+        plans = []
+        # Candidates: pitch azimuths, each with the two symmetric finger orders, and three ways
+        # to the pre-grasp pose (a straight line, through a point nearer the base, a straight
+        # line in joint space).
+        lift = np.array([0.0, 0.0, KETTLE_LIFT])
+        for azimuth, sign, staging in itertools.product(KETTLE_AZIMUTHS, (1.0, -1.0), ("cartesian", "via_near", "joints")):
             tilt = np.cos(azimuth) * away + np.sin(azimuth) * bar
             z = np.cos(KETTLE_PITCH) * np.array([0.0, 0.0, -1.0]) + np.sin(KETTLE_PITCH) * tilt
             y = np.cross(z, bar)
-            y /= np.linalg.norm(y)
-            rotations += [np.stack([np.cross(sign * y, z), sign * y, z], axis=1) for sign in (1.0, -1.0)]
-
-        def path(rotation: np.ndarray) -> list[np.ndarray]:
-            return [make_pose(rotation, handle - 0.12 * rotation[:, 2]), make_pose(rotation, handle),
-                    make_pose(turn @ rotation, goal_handle + lift), make_pose(turn @ rotation, goal_handle)]  # fmt: skip
-
-        grasp_rot = self._most_reachable(sim, rotations, path)
-        pre = handle - 0.12 * grasp_rot[:, 2]
-        place_rot = turn @ grasp_rot
-        grasp = make_pose(grasp_rot, handle)
-        self._go(make_pose(grasp_rot, pre), 0.0)
-        self._go(grasp, 0.0, APPROACH_SPEED)
-        self._hold(8, 1.0)
-        self._go(make_pose(grasp_rot, handle + lift), 1.0, APPROACH_SPEED)
-        self._go(make_pose(place_rot, goal_handle + lift), 1.0, CARRY_SPEED)
-        self._go(make_pose(place_rot, goal_handle), 1.0, APPROACH_SPEED)
-        self._hold(8, 0.0)
-        # Let go cleanly: in the pitched hand the handle rests on the lower finger, which would
-        # drag the kettle along when the hand backs off; first drop that finger away from it.
-        y_down = place_rot[:, 1] * (-1.0 if place_rot[2, 1] > 0 else 1.0)
-        clear = goal_handle + RELEASE_SHIFT * y_down
-        self._go(make_pose(place_rot, clear), 0.0, APPROACH_SPEED)
-        self._go(make_pose(place_rot, clear - 0.10 * place_rot[:, 2]), 0.0, APPROACH_SPEED)
-
-    @staticmethod
-    def _most_reachable(sim: FR3KitchenSim, rotations: list[np.ndarray], path) -> np.ndarray:
-        """The hand orientation whose IK solutions (from the arm's present joints, through the
-        poses ``path(rotation)`` in turn) keep the largest margin to the FR3's joint limits (the
-        symmetric grasps differ by a half turn of the wrist, which decides whether joint 7 runs
-        into its limit), reach the poses and do not run the arm into the kitchen."""
-        lower, upper = sim.ik.model.jnt_range[:7, 0], sim.ik.model.jnt_range[:7, 1]
-        best, best_score = rotations[0], -np.inf
-        for rotation in rotations:
-            score = np.inf
-            poses = path(rotation)
-            for q, pose in zip(sim.ik.solve_path(poses, iterations=60), poses, strict=True):
-                error = np.linalg.norm(sim.ik.tcp_pose_of(q)[:3, 3] - pose[:3, 3])
-                margin = float(np.min(np.minimum(q - lower, upper - q)))
-                score = min(score, margin - 10.0 * error - 1.0 * sim.arm_collisions(q))
-            if score > best_score:
-                best, best_score = rotation, score
-        return best
+            y = sign * y / np.linalg.norm(y)
+            grasp_rot = np.stack([np.cross(y, z), y, z], axis=1)
+            place_rot = turn @ grasp_rot
+            plan = Plan(sim.commanded_pose)
+            pre = handle - 0.12 * z
+            if staging == "joints":  # a straight line in joint space to the IK solution from here
+                plan.go_joints(sim, make_pose(grasp_rot, pre), 0.0, avoid_kettle=True)
+            else:
+                if staging == "via_near":  # through a point nearer the base: a straight line can need the arm fully stretched
+                    via = 0.5 * (plan.last[:3, 3] + pre) * np.array([VIA_NEAR, VIA_NEAR, 1.0])
+                    plan.go(make_pose(grasp_rot, via), 0.0, avoid_kettle=True)
+                plan.go(make_pose(grasp_rot, pre), 0.0, avoid_kettle=True)
+            plan.go(make_pose(grasp_rot, handle), 0.0, APPROACH_SPEED)
+            plan.hold(8, 1.0)
+            plan.go(make_pose(grasp_rot, handle + lift), 1.0, APPROACH_SPEED)
+            plan.go(make_pose(place_rot, goal_handle + lift), 1.0, CARRY_SPEED)
+            plan.go(make_pose(place_rot, goal_handle), 1.0, APPROACH_SPEED)
+            plan.hold(8, 0.0)
+            # Let go cleanly: in the pitched hand the handle rests on the lower finger, which
+            # would drag the kettle along when the hand backs off; first drop that finger away.
+            y_down = place_rot[:, 1] * (-1.0 if place_rot[2, 1] > 0 else 1.0)
+            clear = goal_handle + RELEASE_SHIFT * y_down
+            plan.go(make_pose(place_rot, clear), 0.0, APPROACH_SPEED)
+            plan.go(make_pose(place_rot, clear - 0.10 * place_rot[:, 2]), 0.0, APPROACH_SPEED)
+            plans.append(plan)
+        return plans
 
     # ----- acting -----
     def act(self, sim: FR3KitchenSim) -> np.ndarray:
-        if self._last is None:
-            self._last = sim.commanded_pose
         if not self.queue:
             if self.phase == "start":
                 self.phase = "microwave"
-                self._plan_microwave(sim)
+                self._execute(sim, self._microwave_plans(sim))
             elif self.phase == "microwave":
                 self.phase = "kettle"
-                self._plan_kettle(sim)
+                self._execute(sim, self._kettle_plans(sim))
             else:
                 self.phase = "done"
-                self._hold(1, 0.0)
-        pose, gripper = self.queue.popleft()
-        action = np.concatenate([delta_action(sim.commanded_pose, pose), [gripper]])
+                self.queue.append(PlanStep(sim.commanded_pose, 0.0))
+        step = self.queue.popleft()
+        action = np.concatenate([delta_action(sim.commanded_pose, step.pose), [step.gripper]])
         # within the robot's per-axis limits (a blocked arm's command lags behind the plan)
         return np.clip(action, FRANKA_FR3.action_low, FRANKA_FR3.action_high).astype(np.float32)
 
@@ -218,4 +350,5 @@ def run_expert(sim: FR3KitchenSim, seed: int, *, on_step=None) -> dict:
         actions.append(action)
         sim.step(action)
     return {"seed": seed, "success": sim.success, "s1": sim.s1, "steps": sim.steps, "s1_step": sim.s1_step,
-            "actions": np.stack(actions), **{k: v for k, v in sim.info().items() if k not in ("is_success",)}}  # fmt: skip
+            "actions": np.stack(actions), "plan_checks": dict(expert.checks),
+            **{k: v for k, v in sim.info().items() if k not in ("is_success",)}}  # fmt: skip

@@ -266,10 +266,11 @@ class FR3KitchenSim:
                 return True
         return False
 
-    def arm_collisions(self, q_arm: np.ndarray) -> int:
+    def arm_collisions(self, q_arm: np.ndarray, *, microwave_angle: float | None = None, kettle: bool = False) -> int:
         """How many contacts the arm (links and hand) would have with the kitchen (the kettle
-        left out) at joint positions ``q_arm`` (kitchen convention), the rest of the scene as it
-        is now: a what-if on a scratch copy of the state, for planning."""
+        left out, unless ``kettle``) or with itself at joint positions ``q_arm`` (kitchen
+        convention), the rest of the scene as it is now, or with the microwave door at
+        ``microwave_angle``: a what-if on a scratch copy of the state, for planning."""
         m = self.model
         if getattr(self, "_scratch", None) is None:
             self._scratch = mujoco.MjData(m)
@@ -277,12 +278,17 @@ class FR3KitchenSim:
             self._robot_geom = np.array([m.geom_bodyid[g] in robot for g in range(m.ngeom)])
             kettle = {self._kettle_body, self._kettle_body + 1}
             self._env_geom = np.array([not self._robot_geom[g] and m.geom_bodyid[g] not in kettle for g in range(m.ngeom)])
+            self._kettle_geom = np.array([m.geom_bodyid[g] in kettle for g in range(m.ngeom)])
         scratch = self._scratch
         scratch.qpos[:] = self.data.qpos
         scratch.qpos[self._arm_qpos] = q_arm
+        if microwave_angle is not None:
+            scratch.qpos[self._microwave_joint.qposadr[0]] = microwave_angle
         mujoco.mj_fwdPosition(m, scratch)
         g1, g2 = scratch.contact.geom1[: scratch.ncon], scratch.contact.geom2[: scratch.ncon]
-        hits = (self._robot_geom[g1] & self._env_geom[g2]) | (self._robot_geom[g2] & self._env_geom[g1])
+        obstacle = (self._env_geom | self._kettle_geom) if kettle else self._env_geom
+        hits = (self._robot_geom[g1] & obstacle[g2]) | (self._robot_geom[g2] & obstacle[g1])
+        hits |= self._robot_geom[g1] & self._robot_geom[g2]  # the arm into itself (e.g. the forearm into the base)
         return int(np.count_nonzero(hits))
 
     def phase_success(self) -> dict:

@@ -66,6 +66,18 @@ class DifferentialIK:
             self.configuration.update(saved)
         return q
 
+    def solve_from(self, q_arm: np.ndarray, target_in_base: np.ndarray, iterations: int = 150) -> np.ndarray:
+        """Arm joints that reach ``target_in_base`` from the arm joints ``q_arm`` (a what-if:
+        the configuration is restored afterwards)."""
+        saved = self.configuration.q.copy()
+        q = saved.copy()
+        q[self._arm_qpos] = q_arm
+        self.configuration.update(q)
+        try:
+            return self.solve(target_in_base, iterations)
+        finally:
+            self.configuration.update(saved)
+
     def solve_path(self, targets: list[np.ndarray], iterations: int = 60) -> list[np.ndarray]:
         """Arm joints reaching each target in turn, starting from the present configuration
         (restored afterwards)."""
