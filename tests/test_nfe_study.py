@@ -1,0 +1,90 @@
+"""lerobot-trajfm-nfe-study: integration error of trained fields vs NFE, offline."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from lerobot_trajfm.core.solvers import integrate
+from lerobot_trajfm.scripts.nfe_study import NFEStudyConfig, chunk_errors, run, steps_for
+
+
+def test_steps_for_spends_exactly_the_budget():
+    assert steps_for("euler", 8) == 8 and steps_for("rk4", 8) == 2
+    assert steps_for("rk4", 6) is None  # not a multiple of RK4's four evaluations
+
+
+def test_chunk_errors_are_zero_for_a_constant_field_and_follow_the_solver_order():
+    """A constant field is integrated exactly by any solver; for v = x (x(1) = e x0) Euler's error
+    at N steps is |e - (1 + 1/N)^N| |x0|, RK4's the same with e^h's 4th-order Taylor polynomial
+    (the reference, RK4 at 64 steps, is exact to ~1e-9)."""
+    noise = torch.randn(5, 4, 2, generator=torch.Generator().manual_seed(0))
+    target = noise + 1.0
+    const = chunk_errors(lambda x, t: torch.ones_like(x), noise, target, [4, 8], reference_steps=16)
+    for key in [("euler", 4), ("euler", 8), ("rk4", 4), ("rk4", 8)]:
+        assert float(const[key]["integration_error"].max()) < 1e-6
+        assert float(const[key]["error_to_demo"].max()) < 1e-6
+    lin = chunk_errors(lambda x, t: x, noise, target, [8], reference_steps=64)
+    rms0 = noise.pow(2).flatten(1).mean(1).sqrt()
+    expected = abs(math.e - (1 + 1 / 8) ** 8) * rms0
+    torch.testing.assert_close(lin[("euler", 8)]["integration_error"], expected, rtol=1e-4, atol=1e-6)
+    h = 0.5  # RK4 at 8 NFE: 2 steps, each multiplying x by the 4th-order Taylor polynomial of e^h
+    rk4 = abs(math.e - (1 + h + h**2 / 2 + h**3 / 6 + h**4 / 24) ** 2) * rms0
+    torch.testing.assert_close(lin[("rk4", 8)]["integration_error"], rk4, rtol=2e-2, atol=1e-6)
+    exact = integrate(lambda x, t: x, noise, method="rk4", num_steps=64)
+    torch.testing.assert_close(exact, math.e * noise, rtol=1e-6, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def two_checkpoints(toy_dataset_root, tmp_path_factory):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_trajfm import TrajFMConfig
+
+    ds = LeRobotDataset("local/toy_pointcloud", root=toy_dataset_root)
+    paths = []
+    for objective in ("trajfm", "consistency_fm"):
+        torch.manual_seed(0)
+        cfg = TrajFMConfig(device="cpu", down_dims=(32, 64), objective=objective)
+        policy = make_policy(cfg, ds_meta=ds.meta)
+        pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+        path = tmp_path_factory.mktemp("ckpt") / objective / "checkpoints" / "last" / "pretrained_model"
+        for part in (policy, pre, post):
+            part.save_pretrained(path)
+        paths.append(path)
+    return paths
+
+
+def test_nfe_study_runs_on_two_checkpoints_and_writes_json_and_png(two_checkpoints, toy_dataset_root, tmp_path):
+    cfg = NFEStudyConfig(
+        policy_paths=two_checkpoints, dataset_repo_id="local/toy_pointcloud", dataset_root=toy_dataset_root,
+        output_dir=tmp_path / "nfe", nfe=[4, 8], reference_steps=8, num_samples=6, batch_size=4, threads=1,
+    )  # fmt: skip
+    result = run(cfg)
+    saved = json.loads((tmp_path / "nfe" / "nfe_study.json").read_text())
+    assert (tmp_path / "nfe" / "nfe_study.png").stat().st_size > 1000
+    assert [p["objective"] for p in saved["policies"]] == ["trajfm", "consistency_fm"]
+    assert len(saved["sample_indices"]) == 6 and saved == json.loads(json.dumps(result))
+    for policy in saved["policies"]:
+        assert [r["nfe"] for r in policy["curves"]["euler"]] == [4, 8]
+        assert [r["nfe"] for r in policy["curves"]["rk4"]] == [4, 8]
+        for rows in policy["curves"].values():
+            for r in rows:
+                assert r["integration_error"]["n"] == 6 and math.isfinite(r["integration_error"]["mean"])
+        # more evaluations, closer to the fine-step solution (both solvers converge)
+        for rows in policy["curves"].values():
+            assert rows[1]["integration_error"]["mean"] < rows[0]["integration_error"]["mean"]
+    # the same command twice: the same windows and noise, the same numbers
+    again = run(cfg)
+    assert again["policies"][0]["curves"] == result["policies"][0]["curves"]
+
+
+def test_nfe_study_rejects_bad_input_early(tmp_path, toy_dataset_root):
+    with pytest.raises(ValueError, match="--policy_paths"):
+        NFEStudyConfig(dataset_repo_id="x")
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        NFEStudyConfig(policy_paths=[tmp_path], dataset_repo_id="x")
