@@ -58,6 +58,11 @@ IK_HOME = fr3_to_kitchen(HOME_Q)  # joint-space moves go to the IK solution foun
 POINTING_DOWN = np.stack([np.cross([0.0, 1.0, 0.0], [0.0, 0.0, -1.0]), [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], axis=1)
 
 
+def rotation_angle(r: np.ndarray) -> float:
+    """Angle (rad) of a rotation matrix, from its trace."""
+    return float(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def min_jerk(s: np.ndarray) -> np.ndarray:
     return 10 * s**3 - 15 * s**4 + 6 * s**5
 
@@ -69,7 +74,8 @@ def segment(start: np.ndarray, end: np.ndarray, *, speed: float = LINEAR_SPEED, 
     steps = max(min_steps, int(np.ceil(max(dist / speed, angle / ANGULAR_SPEED))))
     slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([start[:3, :3], end[:3, :3]])))
     s = min_jerk(np.arange(1, steps + 1) / steps)
-    return [make_pose(slerp(si).as_matrix(), start[:3, 3] + si * (end[:3, 3] - start[:3, 3])) for si in s]
+    rotations = slerp(s).as_matrix()  # all at once: one scipy call per segment, not per step
+    return [make_pose(r, start[:3, 3] + si * (end[:3, 3] - start[:3, 3])) for r, si in zip(rotations, s, strict=True)]
 
 
 @dataclass(frozen=True)
@@ -156,7 +162,7 @@ def check_plan(sim: FR3KitchenSim, plan: Plan, *, collision_every: int = 3, give
     collisions = 0
     for i, (step, q, tcp) in enumerate(_rollout(sim, plan)):
         position = max(position, float(np.linalg.norm(tcp[:3, 3] - step.pose[:3, 3])))
-        rotation = max(rotation, float(np.linalg.norm(Rotation.from_matrix(tcp[:3, :3] @ step.pose[:3, :3].T).as_rotvec())))
+        rotation = max(rotation, rotation_angle(tcp[:3, :3] @ step.pose[:3, :3].T))
         margin = min(margin, float(np.min(np.minimum(q - lower, upper - q))))
         if step.collide and i % collision_every == 0:
             collisions += sim.arm_collisions(q, microwave_angle=step.microwave_angle, kettle=step.avoid_kettle) > 0
