@@ -10,11 +10,18 @@ Importing this package registers with LeRobot:
 LeRobot imports it by itself through the ``lerobot_policy_trajfm`` distribution.
 """
 
-from .envs import MetaworldRGBDEnvConfig
-from .policy import TrajFMConfig, TrajFMPolicy, make_trajfm_pre_post_processors
-from .processors.rgbd_to_point_cloud import RGBDToPointCloudStep
-from . import robots  # noqa: F401  registers the robots franka_fr3 and spot
-from .datasets import column_cache as _column_cache
+import os
+
+# Offscreen rendering without a display: MuJoCo picks its GL backend when it is first imported,
+# and LeRobot's own imports below can be the first, so choose EGL before any of them.
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    os.environ["MUJOCO_GL"] = "egl"
+
+from .envs import MetaworldRGBDEnvConfig  # noqa: E402
+from .policy import TrajFMConfig, TrajFMPolicy, make_trajfm_pre_post_processors  # noqa: E402
+from .processors.rgbd_to_point_cloud import RGBDToPointCloudStep  # noqa: E402
+from . import robots  # noqa: F401, E402  registers the robots franka_fr3 and spot
+from .datasets import column_cache as _column_cache  # noqa: E402
 
 _column_cache.install()
 

@@ -39,7 +39,7 @@ def test_chunk_errors_are_zero_for_a_constant_field_and_follow_the_solver_order(
 
 
 @pytest.fixture(scope="module")
-def two_checkpoints(toy_dataset_root, tmp_path_factory):
+def three_checkpoints(toy_dataset_root, tmp_path_factory):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
@@ -47,7 +47,7 @@ def two_checkpoints(toy_dataset_root, tmp_path_factory):
 
     ds = LeRobotDataset("local/toy_pointcloud", root=toy_dataset_root)
     paths = []
-    for objective in ("trajfm", "consistency_fm"):
+    for objective in ("trajfm", "consistency_fm", "ddpm"):
         torch.manual_seed(0)
         cfg = TrajFMConfig(device="cpu", down_dims=(32, 64), objective=objective)
         policy = make_policy(cfg, ds_meta=ds.meta)
@@ -59,17 +59,19 @@ def two_checkpoints(toy_dataset_root, tmp_path_factory):
     return paths
 
 
-def test_nfe_study_runs_on_two_checkpoints_and_writes_json_and_png(two_checkpoints, toy_dataset_root, tmp_path):
+def test_nfe_study_runs_on_three_checkpoints_and_writes_json_and_png(three_checkpoints, toy_dataset_root, tmp_path):
     cfg = NFEStudyConfig(
-        policy_paths=two_checkpoints, dataset_repo_id="local/toy_pointcloud", dataset_root=toy_dataset_root,
+        policy_paths=three_checkpoints, dataset_repo_id="local/toy_pointcloud", dataset_root=toy_dataset_root,
         output_dir=tmp_path / "nfe", nfe=[4, 8], reference_steps=8, num_samples=6, batch_size=4, threads=1,
     )  # fmt: skip
     result = run(cfg)
     saved = json.loads((tmp_path / "nfe" / "nfe_study.json").read_text())
     assert (tmp_path / "nfe" / "nfe_study.png").stat().st_size > 1000
-    assert [p["objective"] for p in saved["policies"]] == ["trajfm", "consistency_fm"]
+    assert [p["objective"] for p in saved["policies"]] == ["trajfm", "consistency_fm", "ddpm"]
     assert len(saved["sample_indices"]) == 6 and saved == json.loads(json.dumps(result))
-    for policy in saved["policies"]:
+    ddpm = saved["policies"][2]  # no velocity field: only its own DDIM sampler's error to the demo
+    assert ddpm["curves"] == {} and ddpm["sampler_to_demo"]["n"] == 6 and ddpm["sampler_to_demo"]["mean"] > 0
+    for policy in saved["policies"][:2]:
         assert [r["nfe"] for r in policy["curves"]["euler"]] == [4, 8]
         assert [r["nfe"] for r in policy["curves"]["rk4"]] == [4, 8]
         for rows in policy["curves"].values():

@@ -20,7 +20,9 @@ and compared with
 - the demonstration's own action chunk for that window: the *error to the demo*, which also
   contains what the field itself got wrong.
 
-Policies trained with ``objective=ddpm`` have no velocity field and are refused. The success
+Policies trained with ``objective=ddpm`` (DP3's baseline) have no velocity field: for them only
+the error to the demo of their own DDIM sampler (the configured step count) is reported, on the
+same windows and noise, so the three methods' accuracy can be compared. The success
 rate at each NFE is a closed-loop question (``lerobot-eval --policy.num_inference_steps=N``);
 this script answers the offline one. Writes ``nfe_study.json`` (every number, the commands'
 inputs, machine) and ``nfe_study.png`` (error vs NFE, log-log, one curve per policy x solver).
@@ -113,8 +115,9 @@ def study_policy(cfg: NFEStudyConfig, path: Path, indices: list[int] | None) -> 
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     policy_cfg = PreTrainedConfig.from_pretrained(path)
-    if getattr(policy_cfg, "objective", None) in (None, "ddpm"):
-        raise ValueError(f"{path}: objective {getattr(policy_cfg, 'objective', None)!r} has no velocity field to integrate")
+    if getattr(policy_cfg, "objective", None) is None:
+        raise ValueError(f"{path}: not a trajfm checkpoint (its config has no 'objective')")
+    flow = policy_cfg.objective != "ddpm"
     policy_cfg.pretrained_path = path
     policy_cfg.device = cfg.device
     sample_indices, dataset = load_windows(cfg, policy_cfg)
@@ -135,9 +138,15 @@ def study_policy(cfg: NFEStudyConfig, path: Path, indices: list[int] | None) -> 
             batch = {k: torch.stack([f[k] for f in frames]) for k, v in frames[0].items() if isinstance(v, torch.Tensor)}
             batch = pre(batch)
             inputs = policy._prepare_inputs(batch, training=True)
+            noise = noise_all[lo : lo + len(rows)]
+            if not flow:  # its own sampler only: the error of its chunk to the demo
+                chunk = model.sample_horizon(inputs, noise=noise)
+                error = (chunk - inputs["action"]).pow(2).flatten(1).mean(1).sqrt()
+                per_sample.setdefault("sampler_to_demo", []).extend(error.tolist())
+                continue
             cond = model.encode(inputs)
             velocity_fn = lambda x, t, c=cond: model.velocity(x, t, c)  # noqa: E731
-            errors = chunk_errors(velocity_fn, noise_all[lo : lo + len(rows)], inputs["action"], cfg.nfe, cfg.reference_steps)
+            errors = chunk_errors(velocity_fn, noise, inputs["action"], cfg.nfe, cfg.reference_steps)
             for key, value in errors.items():
                 if isinstance(value, dict):
                     slot = per_sample.setdefault(key, {"integration_error": [], "error_to_demo": []})
@@ -148,7 +157,11 @@ def study_policy(cfg: NFEStudyConfig, path: Path, indices: list[int] | None) -> 
     seconds = time.perf_counter() - start
     result = {"path": str(path), "objective": policy_cfg.objective, "solver_configured": policy_cfg.solver,
               "num_inference_steps_configured": policy_cfg.num_inference_steps, "seconds": round(seconds, 1),
-              "reference_to_demo": _summary(per_sample.pop("reference_to_demo")), "curves": {}}  # fmt: skip
+              "curves": {}}  # fmt: skip
+    if not flow:
+        result["sampler_to_demo"] = _summary(per_sample.pop("sampler_to_demo"))
+        return result, sample_indices
+    result["reference_to_demo"] = _summary(per_sample.pop("reference_to_demo"))
     for (method, n), values in sorted(per_sample.items(), key=lambda kv: (kv[0][0], kv[0][1])):
         result["curves"].setdefault(method, []).append(
             {"nfe": n, "steps": steps_for(method, n), **{name: _summary(v) for name, v in values.items()}}
@@ -172,13 +185,19 @@ def plot(result: dict, path: Path) -> None:
     for k, policy in enumerate(result["policies"]):
         for method, line in (("rk4", "-"), ("euler", "--")):
             rows = policy["curves"].get(method, [])
+            if not rows:
+                continue
             nfe = [r["nfe"] for r in rows]
             for ax, name in zip(axes, ("integration_error", "error_to_demo"), strict=True):
                 mean = [r[name]["mean"] for r in rows]
                 half = [r[name]["ci95_half_width"] for r in rows]
                 ax.errorbar(nfe, mean, yerr=half, fmt=line, color=f"C{k}", marker="o", ms=3, capsize=2,
                             label=f"{policy['label']}, {method}")  # fmt: skip
-        axes[1].axhline(policy["reference_to_demo"]["mean"], color=f"C{k}", lw=0.8, ls=":")
+        if "reference_to_demo" in policy:
+            axes[1].axhline(policy["reference_to_demo"]["mean"], color=f"C{k}", lw=0.8, ls=":")
+        else:  # ddpm: its own sampler at its configured steps
+            axes[1].axhline(policy["sampler_to_demo"]["mean"], color=f"C{k}", lw=1.2, ls="-.",
+                            label=f"{policy['label']}, DDIM-{policy['num_inference_steps_configured']}")  # fmt: skip
     for ax, title in zip(axes, ("vs the field's own RK4 fine-step solution", "vs the demonstration's actions (dotted: fine-step)"), strict=True):
         ax.set_xscale("log")
         ax.set_yscale("log")
@@ -187,6 +206,8 @@ def plot(result: dict, path: Path) -> None:
         ax.set_title(title, fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=7)
+    if any("sampler_to_demo" in p for p in result["policies"]):
+        axes[1].legend(fontsize=7)
     fig.suptitle(f"{result['config']['dataset_repo_id']}: {result['config']['num_samples']} windows (bars: 95% CI)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -209,6 +230,8 @@ def run(cfg: NFEStudyConfig) -> dict:
         result["policies"].append(policy)
         for method, rows in policy["curves"].items():
             logger.info("  %s: %s", method, ", ".join(f"NFE {r['nfe']}: {r['integration_error']['mean']:.4f}" for r in rows))
+        if "sampler_to_demo" in policy:
+            logger.info("  own sampler to the demo: %.4f", policy["sampler_to_demo"]["mean"])
     result["sample_indices"] = indices
     (cfg.output_dir / "nfe_study.json").write_text(json.dumps(result, indent=2) + "\n")
     plot(result, cfg.output_dir / "nfe_study.png")
