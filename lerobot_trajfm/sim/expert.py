@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import itertools
 from collections import deque
+from contextlib import closing
 from dataclasses import dataclass
 
 import numpy as np
@@ -124,7 +125,6 @@ class PlanCheck:
     rotation_error: float  # largest angle between them (rad)
     collisions: int  # checked steps at which the arm would touch the kitchen
     joint_margin: float  # smallest distance of a joint from its limit (rad)
-    complete: bool = True  # False: the check gave up part-way (the cost is a lower bound)
 
     @property
     def cost(self) -> float:
@@ -154,20 +154,20 @@ def check_plan(sim: FR3KitchenSim, plan: Plan, *, collision_every: int = 3, give
     catch-up actions jump.
 
     The cost only grows along the plan, so the check stops as soon as it exceeds
-    ``give_up_above`` (the best candidate's so far): the result then says so
-    (``complete=False``) and its cost is a lower bound."""
+    ``give_up_above`` (the best candidate's so far); the cost returned is then a lower bound."""
     lower, upper = sim.ik.model.jnt_range[:7, 0], sim.ik.model.jnt_range[:7, 1]
     position = rotation = 0.0
     margin = np.inf
     collisions = 0
-    for i, (step, q, tcp) in enumerate(_rollout(sim, plan)):
-        position = max(position, float(np.linalg.norm(tcp[:3, 3] - step.pose[:3, 3])))
-        rotation = max(rotation, rotation_angle(tcp[:3, :3] @ step.pose[:3, :3].T))
-        margin = min(margin, float(np.min(np.minimum(q - lower, upper - q))))
-        if step.collide and i % collision_every == 0:
-            collisions += sim.arm_collisions(q, microwave_angle=step.microwave_angle, kettle=step.avoid_kettle) > 0
-        if PlanCheck(position, rotation, collisions, margin).cost > give_up_above:
-            return PlanCheck(position, rotation, collisions, margin, complete=False)
+    with closing(_rollout(sim, plan)) as rollout:  # closing restores the IK, also on break
+        for i, (step, q, tcp) in enumerate(rollout):
+            position = max(position, float(np.linalg.norm(tcp[:3, 3] - step.pose[:3, 3])))
+            rotation = max(rotation, rotation_angle(tcp[:3, :3] @ step.pose[:3, :3].T))
+            margin = min(margin, float(np.min(np.minimum(q - lower, upper - q))))
+            if step.collide and i % collision_every == 0:
+                collisions += sim.arm_collisions(q, microwave_angle=step.microwave_angle, kettle=step.avoid_kettle) > 0
+            if PlanCheck(position, rotation, collisions, margin).cost > give_up_above:
+                break
     return PlanCheck(position, rotation, collisions, margin)
 
 
@@ -191,14 +191,15 @@ def joint_segment(sim: FR3KitchenSim, q_from: np.ndarray, q_to: np.ndarray, *, s
     return [sim.ik.tcp_pose_of(q_from + si * (q_to - q_from)) for si in min_jerk(np.arange(1, steps + 1) / steps)]
 
 
-def best_plan(sim: FR3KitchenSim, plans: list[Plan]) -> Plan:
-    """The candidate the IK follows best (:func:`check_plan`); ties go to the first."""
-    best, best_cost = plans[0], np.inf
+def best_plan(sim: FR3KitchenSim, plans: list[Plan]) -> tuple[Plan, PlanCheck]:
+    """The candidate the IK follows best and its (complete) check (:func:`check_plan`); ties go
+    to the first. A new best never exceeds the previous best's cost, so its check runs to the end."""
+    best, best_check = plans[0], None
     for plan in plans:
-        cost = check_plan(sim, plan, give_up_above=best_cost).cost
-        if cost < best_cost:
-            best, best_cost = plan, cost
-    return best
+        check = check_plan(sim, plan, give_up_above=np.inf if best_check is None else best_check.cost)
+        if best_check is None or check.cost < best_check.cost:
+            best, best_check = plan, check
+    return best, best_check
 
 
 class MicrowaveKettleExpert:
@@ -219,8 +220,7 @@ class MicrowaveKettleExpert:
         self.checks = {}
 
     def _execute(self, sim: FR3KitchenSim, plans: list[Plan]) -> None:
-        plan = best_plan(sim, plans)
-        self.checks[self.phase] = check_plan(sim, plan)
+        plan, self.checks[self.phase] = best_plan(sim, plans)
         self.queue.extend(plan.steps)
 
     # ----- planning -----

@@ -78,20 +78,6 @@ class DifferentialIK:
         finally:
             self.configuration.update(saved)
 
-    def solve_path(self, targets: list[np.ndarray], iterations: int = 60) -> list[np.ndarray]:
-        """Arm joints reaching each target in turn, starting from the present configuration
-        (restored afterwards)."""
-        saved = self.configuration.q.copy()
-        out = []
-        try:
-            for target in targets:
-                for _ in range(iterations):
-                    q = self.step(target)
-                out.append(q)
-        finally:
-            self.configuration.update(saved)
-        return out
-
     def tcp_pose_of(self, q_arm: np.ndarray) -> np.ndarray:
         saved = self.configuration.q.copy()
         q = saved.copy()
