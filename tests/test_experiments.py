@@ -38,6 +38,20 @@ def test_bootstrap_and_paired_difference():
         paired_difference({1: 1}, {2: 1})
 
 
+def test_training_curve_reads_lerobot_train_log_lines():
+    log = (
+        "Training:   5%|5         | 40/800 [00:11<02:54,  4.36step/s]INFO 2026-12-15 16:09:57 ot_train.py:641 "
+        "step:40 smpl:1K ep:14 epch:1.43 loss:0.376 grdn:2.588 lr:4.1e-05 updt_s:0.257 data_s:0.021 smp/s:115 "
+        "loss_ddpm:0.376\nINFO ... Checkpoint policy after step 800\n"
+        "INFO x step:2K smpl:64K ep:2K epch:57 loss:0.012 grdn:0.1 lr:1.0e-06 loss_cfm:0.01 loss_multistep:0.002\n"
+    )
+    # lerobot prints step 80 as "80" and 2400 as "2K": the step comes from the line's index
+    assert harness.training_curve(log, log_freq=40) == [
+        {"step": 40, "loss": 0.376, "grdn": 2.588, "lr": 4.1e-05, "loss_ddpm": 0.376},
+        {"step": 80, "loss": 0.012, "grdn": 0.1, "lr": 1.0e-06, "loss_cfm": 0.01, "loss_multistep": 0.002},
+    ]
+
+
 def test_grid_definitions_are_consistent():
     for name, spec in harness.GRIDS.items():
         cells = harness.grid_cells(spec)
@@ -65,13 +79,21 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
         held = cell["held_out"]  # 2 demos (seeds 0, 1), 2 evaluation episodes (100000, 100001)
         assert held["distinct_eval_initial_states"] == 2 and held["eval_states_equal_to_a_demo"] == 0
         assert cell["demo_seeds"] == [0, 1] and held["min_distance_to_a_demo"] > 0
-    # an interrupted cell (no JSON) is redone, a finished one is skipped
+        curve = cell["train_curve"]  # 4 steps logged every step
+        assert [r["step"] for r in curve] == [1, 2, 3, 4] and all(r["loss"] > 0 for r in curve)
+    # an interrupted cell (no JSON) is redone, a finished one is skipped; the redone cell reuses the
+    # finished training and still reports that training's own wall-clock and curve
+    first = json.loads((results / f"{next(iter(status))}.json").read_text())
     (results / f"{next(iter(status))}.json").unlink()
     calls = []
     original = harness.run_cell
     monkeypatch.setattr(harness, "run_cell", lambda *a, **k: calls.append(a[1].name) or original(*a, **k))
     status2 = harness.run(cfg)
     assert calls == [next(iter(status))] and sorted(status2.values()) == ["finished earlier", "ran"]
+    again = json.loads((results / f"{next(iter(status))}.json").read_text())
+    assert again["train_shared_with_earlier_cell"] and not first["train_shared_with_earlier_cell"]
+    assert again["wall_clock_s"]["train_s"] == first["wall_clock_s"]["train_s"] > 0
+    assert again["train_curve"] == first["train_curve"]
     summary = report.run(report.ReportConfig(results_dir=results))
     rows = {r["method"]: r for r in summary["rows"]}
     assert set(rows) == {"trajfm", "consistency_fm"} and rows["consistency_fm"]["trajfm_minus_this_success_pct"]["n_pairs"] == 2

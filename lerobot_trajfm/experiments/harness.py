@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
@@ -186,26 +187,63 @@ def _train_key(spec: GridSpec, cell: Cell) -> str:
     return hashlib.sha256(json.dumps([str(f) for f in flags]).encode()).hexdigest()[:10]
 
 
-def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> tuple[Path, float | None, list[str]]:
-    """Train (or reuse a finished training with identical flags); returns the checkpoint."""
+_LOG_FIELD = re.compile(r"\b(step|loss|lr|grdn|loss_[a-z_]+):(\S+)")
+_SUFFIX = {"K": 1e3, "M": 1e6, "B": 1e9}
+
+
+def _number(text: str) -> float:
+    if text[-1:] in _SUFFIX:
+        return float(text[:-1]) * _SUFFIX[text[-1]]
+    return float(text)
+
+
+def training_curve(log_text: str, log_freq: int) -> list[dict]:
+    """The loss curve lerobot-train logged every ``log_freq`` steps: one row per logged line (loss,
+    lr, grad norm and each objective term, e.g. ``loss_cfm``, each averaged over the steps since the
+    previous line), read from its ``step:... loss:...`` lines. The step is the line's index times
+    ``log_freq``: lerobot prints it rounded (2400 as "2K")."""
+    rows = []
+    for line in log_text.splitlines():
+        if " step:" not in line or " loss:" not in line:
+            continue
+        row = {}
+        for key, value in _LOG_FIELD.findall(line):
+            try:
+                row[key] = _number(value)
+            except ValueError:
+                continue
+        if "loss" in row:
+            row["step"] = (len(rows) + 1) * log_freq
+            rows.append(row)
+    return rows
+
+
+def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> tuple[Path, dict, list[str]]:
+    """Train (or reuse a finished training with identical flags); returns the checkpoint and the
+    training's record (its own wall-clock and loss curve, kept with it, so a reusing cell reports them
+    too, with ``reused: true``)."""
     out = work / "train" / cell.task / f"{_train_key(spec, cell)}_seed{cell.seed}"
     done = out / "trajfm_train_done.json"
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    log_freq = max(1, spec.steps // 20)
     cmd = [
         _bin("lerobot-train"), "--policy.type=trajfm", f"--policy.preset={spec.preset}", f"--policy.device={device}",
         f"--policy.aux_batch_fraction={spec.aux_batch_fraction}", "--policy.push_to_hub=false",
         "--policy.scheduler_warmup_steps=50", f"--dataset.repo_id=local/{cell.task}_pointclouds",
         f"--dataset.root={clouds}", f"--output_dir={out}", f"--steps={spec.steps}", f"--batch_size={spec.batch_size}",
-        f"--save_freq={spec.steps}", f"--log_freq={max(1, spec.steps // 20)}", "--num_workers=0", f"--seed={cell.seed}",
+        f"--save_freq={spec.steps}", f"--log_freq={log_freq}", "--num_workers=0", f"--seed={cell.seed}",
         *METHODS[cell.method][0], *spec.extra_train_args,
     ]  # fmt: skip
     if done.exists() and checkpoint.exists():
-        return checkpoint, None, cmd  # shared with an earlier cell
+        record = json.loads(done.read_text())
+        return checkpoint, {**record, "reused": True}, cmd  # shared with an earlier cell (or run)
     if out.exists():
         shutil.rmtree(out)  # an interrupted training: start it again
-    seconds = _run(cmd, work / "logs" / f"{cell.name}_train.log")
-    done.write_text(json.dumps({"seconds": seconds, "command": cmd}))
-    return checkpoint, seconds, cmd
+    log = work / "logs" / f"{cell.name}_train.log"
+    seconds = _run(cmd, log)
+    record = {"seconds": seconds, "command": cmd, "curve": training_curve(log.read_text(errors="replace"), log_freq)}
+    done.write_text(json.dumps(record))
+    return checkpoint, {**record, "reused": False}, cmd
 
 
 def evaluate(spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: str) -> tuple[dict, float, list[str]]:
@@ -266,7 +304,7 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
     from .initial_states import held_out_report
 
     clouds, data_times = prepare_data(spec, cell.task, work)
-    checkpoint, train_s, train_cmd = train(spec, cell, clouds, work, device)
+    checkpoint, training, train_cmd = train(spec, cell, clouds, work, device)
     evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device)
     demo_seeds = kept_demo_seeds(clouds.parent / "demos_rgbd", cell.task)
     eval_seeds = [e["seed"] for e in evaluation["episodes"]]
@@ -277,8 +315,11 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
         "git_commit": git_commit(),
         "machine": machine(),
         "versions": _versions(),
-        "wall_clock_s": {**data_times, "train_s": train_s, "eval_s": eval_s},
-        "train_shared_with_earlier_cell": train_s is None,
+        # train_s: the training's own wall-clock, also when this cell reused it (older trainings
+        # recorded none: then None)
+        "wall_clock_s": {**data_times, "train_s": training.get("seconds"), "eval_s": eval_s},
+        "train_shared_with_earlier_cell": training["reused"],
+        "train_curve": training.get("curve", []),
         "commands": {"train": train_cmd, "eval": eval_cmd},
         "checkpoint_evaluated": "last",
         "demo_seeds": demo_seeds,
