@@ -239,7 +239,7 @@ def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> 
         return checkpoint, {**record, "reused": True}, cmd  # shared with an earlier cell (or run)
     if out.exists():
         shutil.rmtree(out)  # an interrupted training: start it again
-    log = work / "logs" / f"{cell.name}_train.log"
+    log = work / "logs" / cell.task / f"{out.name}_train.log"  # named like the training, not the cell
     seconds = _run(cmd, log)
     record = {"seconds": seconds, "command": cmd, "curve": training_curve(log.read_text(errors="replace"), log_freq)}
     done.write_text(json.dumps(record))
@@ -249,18 +249,22 @@ def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> 
 def evaluate(spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: str) -> tuple[dict, float, list[str]]:
     from ..scripts.main_job import is_fr3_kitchen_task
 
-    out = work / "eval" / cell.name
-    if out.exists():
-        shutil.rmtree(out)
     fr3 = is_fr3_kitchen_task(cell.task)
     env_args = ["--env.type=fr3_kitchen_rgbd" if fr3 else "--env.type=metaworld_rgbd", f"--env.task={cell.task}"]
     cmd = [
         _bin("lerobot-eval"), f"--policy.path={checkpoint}", f"--policy.device={device}", *env_args,
         f"--eval.n_episodes={cell.eval_episodes}", f"--eval.batch_size={min(spec.eval_batch_size, cell.eval_episodes)}",
-        "--eval.use_async_envs=false", f"--seed={spec.eval_seed}", f"--output_dir={out}",
+        "--eval.use_async_envs=false", f"--seed={spec.eval_seed}",
         *METHODS[cell.method][1], *spec.extra_eval_args,
     ]  # fmt: skip
-    seconds = _run(cmd, work / "logs" / f"{cell.name}_eval.log")
+    # One directory (and log) per distinct evaluation, so cells of other budgets or grids that share
+    # a cell name never overwrite each other's videos and logs.
+    key = hashlib.sha256(json.dumps(cmd[1:]).encode()).hexdigest()[:10]
+    out = work / "eval" / cell.task / f"{cell.name}__{key}"
+    if out.exists():
+        shutil.rmtree(out)  # an interrupted evaluation: start it again
+    cmd.append(f"--output_dir={out}")
+    seconds = _run(cmd, work / "logs" / cell.task / f"{cell.name}__{key}_eval.log")
     info = json.loads((out / "eval_info.json").read_text())
     episodes = []
     for task in info["per_task"]:
