@@ -133,3 +133,52 @@ def test_what_the_seeds_randomise_is_what_is_compared():
     assert report["eval_states_equal_to_a_demo"] == 1 and report["distinct_eval_initial_states"] == 3
     fr3 = initial_state_vectors("microwave-kettle", [0, 1])
     assert fr3.shape == (2, 5) and not np.allclose(fr3[0], fr3[1])
+
+
+def _fake_cell(method: str, steps: int, successes: list[bool], seed: int = 0, curve: bool = True) -> dict:
+    return {
+        "cell": {"task": "assembly-v3", "method": method, "seed": seed, "eval_episodes": len(successes)},
+        "grid": {"steps": steps},
+        "wall_clock_s": {"train_s": 60.0 * steps / 800},
+        "train_curve": [{"step": s, "loss": 1.0 / s} for s in (steps // 2, steps)] if curve else [],
+        "episodes": [{"seed": 100000 + i, "sum_reward": float(ok), "max_reward": 1.0, "success": ok}
+                     for i, ok in enumerate(successes)],
+    }  # fmt: skip
+
+
+def test_budget_sweep_report_keeps_budgets_apart(tmp_path):
+    """Cells of the same task/method at two budgets (two results dirs) are two rows; the paired
+    difference pairs trajfm with the other method at the same budget only."""
+    low, high, out = tmp_path / "800", tmp_path / "2400", tmp_path / "sweep"
+    cells = {
+        low / "a__trajfm.json": _fake_cell("trajfm", 800, [True, False, False, False]),
+        low / "a__ddpm.json": _fake_cell("ddpm", 800, [True, True, True, False]),
+        high / "a__trajfm.json": _fake_cell("trajfm", 2400, [True, True, True, True]),
+        high / "a__ddpm.json": _fake_cell("ddpm", 2400, [True, True, False, False], curve=False),
+    }
+    for path, cell in cells.items():
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(json.dumps(cell))
+    summary = report.run(report.ReportConfig(results_dir=out, include=[low, high]))
+    rows = {(r["method"], r["train_steps"]): r for r in summary["rows"]}
+    assert set(rows) == {("trajfm", 800), ("ddpm", 800), ("trajfm", 2400), ("ddpm", 2400)}
+    assert rows[("trajfm", 2400)]["successes"] == 4 and rows[("ddpm", 800)]["successes"] == 3
+    assert rows[("ddpm", 800)]["trajfm_minus_this_success_pct"]["mean"] == pytest.approx(-50)
+    assert rows[("ddpm", 2400)]["trajfm_minus_this_success_pct"]["mean"] == pytest.approx(50)
+    assert rows[("ddpm", 2400)]["train_curves"] == {} and len(rows[("trajfm", 800)]["train_curves"]["0"]) == 2
+    assert "| assembly-v3 | ddpm | 2400 | 3.0 |" in (out / "report.md").read_text()
+    for png in ("success.png", "success_vs_steps.png", "train_loss.png"):
+        assert (out / png).stat().st_size > 1000
+    # the same training reported twice would count its episodes twice: refused, naming both files
+    (out / "again.json").write_text(json.dumps(cells[low / "a__ddpm.json"]))
+    with pytest.raises(ValueError, match="method=ddpm steps=800 seed=0.*again.json"):
+        report.run(report.ReportConfig(results_dir=out, include=[low, high]))
+    with pytest.raises(FileNotFoundError, match="no results directory"):
+        report.run(report.ReportConfig(results_dir=out, include=[tmp_path / "missing"]))
+
+
+def test_single_budget_report_draws_no_budget_curve(tmp_path):
+    (tmp_path / "a.json").write_text(json.dumps(_fake_cell("trajfm", 800, [True, False], curve=False)))
+    report.run(report.ReportConfig(results_dir=tmp_path))
+    assert (tmp_path / "success.png").exists()
+    assert not (tmp_path / "success_vs_steps.png").exists() and not (tmp_path / "train_loss.png").exists()

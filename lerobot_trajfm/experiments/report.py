@@ -2,19 +2,24 @@
 cell JSONs that ``lerobot-trajfm-experiment`` writes.
 
     lerobot-trajfm-experiment-report --results_dir=docs/results/metaworld_cpu
+    # a training-budget sweep: cells of several results dirs (one per budget) in one report
+    lerobot-trajfm-experiment-report --results_dir=docs/results/budget_assembly-v3 \
+        --include='[docs/results/metaworld_cpu_20eps,docs/results/metaworld_cpu_20eps_2400steps]'
 
-Per task and method, pooled over training seeds: success rate with its Wilson 95% interval,
+Per task, method and training budget (steps), pooled over training seeds: success rate with its Wilson 95% interval,
 mean episode reward with a bootstrap 95% interval, first-phase (S1) success where the task has
 phases, and the paired difference to ``trajfm`` on the same (training seed, evaluation seed)
-episodes. Every cell evaluates its last checkpoint, never the best of several evaluations.
-Writes ``report.md``, ``report.json`` and ``success.png`` into the results directory.
+episodes at the same budget. Every cell evaluates its last checkpoint, never the best of several
+evaluations. Writes ``report.md``, ``report.json`` and ``success.png`` into the results directory;
+where a task has cells at more than one budget, also ``success_vs_steps.png``, and where cells
+carry their training's loss curve, ``train_loss.png``.
 """
 
 from __future__ import annotations
 
 import json
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
@@ -26,20 +31,43 @@ REFERENCE = "trajfm"
 
 @dataclass
 class ReportConfig:
+    # Where the report is written; its cell JSONs (if any) are part of it.
     results_dir: Path = Path("docs/results/smoke")
+    # More results dirs whose cells join the report, e.g. the same grid run at other training
+    # budgets (``--steps``): rows are kept apart by their training steps.
+    include: list[Path] = field(default_factory=list)
     plot: bool = True
 
 
 def load_cells(results_dir: Path) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted(Path(results_dir).glob("*.json")) if p.name != "report.json"]
+    cells = []
+    for path in sorted(Path(results_dir).glob("*.json")):
+        if path.name == "report.json":
+            continue
+        cell = json.loads(path.read_text())
+        cell["_path"] = str(path)
+        cells.append(cell)
+    return cells
+
+
+def _key(cell: dict) -> tuple[str, str, int]:
+    return cell["cell"]["task"], cell["cell"]["method"], int(cell["grid"]["steps"])
 
 
 def summarise(cells: list[dict]) -> dict:
-    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    groups: dict[tuple[str, str, int], list[dict]] = defaultdict(list)
+    seen: dict[tuple, str] = {}
     for cell in cells:
-        groups[(cell["cell"]["task"], cell["cell"]["method"])].append(cell)
+        ident = (*_key(cell), cell["cell"]["seed"])
+        if ident in seen:  # the same training evaluated twice would count its episodes twice
+            raise ValueError(
+                f"two results for task={ident[0]} method={ident[1]} steps={ident[2]} seed={ident[3]}: "
+                f"{seen[ident]} and {cell.get('_path', '?')}; keep one of them out of the report"
+            )
+        seen[ident] = cell.get("_path", "?")
+        groups[_key(cell)].append(cell)
     rows = {}
-    for (task, method), members in sorted(groups.items()):
+    for (task, method, steps), members in sorted(groups.items()):
         episodes = [(c["cell"]["seed"], e) for c in members for e in c["episodes"]]
         n = len(episodes)
         k = sum(e["success"] for _, e in episodes)
@@ -52,17 +80,18 @@ def summarise(cells: list[dict]) -> dict:
             "success_ci_pct": [100 * low, 100 * high],
             "reward_mean": sum(rewards) / n, "reward_ci": [r_low, r_high],
             "distinct_eval_seeds": len({e["seed"] for _, e in episodes}),
-            "train_steps": members[0]["grid"]["steps"],
+            "train_steps": steps,
             "train_s": [c["wall_clock_s"].get("train_s") for c in members],
+            "train_curves": {str(c["cell"]["seed"]): c["train_curve"] for c in members if c.get("train_curve")},
         }  # fmt: skip
         if all("s1_success" in e for _, e in episodes):
             s1 = sum(e["s1_success"] for _, e in episodes)
             s1_low, s1_high = wilson_interval(s1, n)
             row.update(s1_pct=100 * s1 / n, s1_ci_pct=[100 * s1_low, 100 * s1_high])
         row["_by_episode"] = {(seed, e["seed"]): e for seed, e in episodes}
-        rows[(task, method)] = row
-    for (task, method), row in rows.items():
-        ref = rows.get((task, REFERENCE))
+        rows[(task, method, steps)] = row
+    for (task, method, steps), row in rows.items():
+        ref = rows.get((task, REFERENCE, steps))
         if ref is not None and method != REFERENCE:
             a = {key: float(e["success"]) for key, e in ref["_by_episode"].items()}
             b = {key: float(e["success"]) for key, e in row["_by_episode"].items()}
@@ -76,16 +105,17 @@ def summarise(cells: list[dict]) -> dict:
 
 def format_markdown(summary: dict) -> str:
     lines = [
-        "| task | method | seeds | episodes | success % [95% Wilson] | S1 % [95%] | reward [95% bootstrap] | "
-        "trajfm - this, success points [95%] |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | method | train steps | train min | seeds | episodes | success % [95% Wilson] | S1 % [95%] | "
+        "reward [95% bootstrap] | trajfm - this, success points [95%] |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in summary["rows"]:
         s1 = f"{r['s1_pct']:.0f} [{r['s1_ci_pct'][0]:.0f}, {r['s1_ci_pct'][1]:.0f}]" if "s1_pct" in r else ""
         d = r.get("trajfm_minus_this_success_pct")
         diff = f"{d['mean']:+.0f} [{d['low']:+.0f}, {d['high']:+.0f}] ({d['n_pairs']} pairs)" if d else ""
+        minutes = ", ".join("?" if t is None else f"{t / 60:.1f}" for t in r["train_s"])
         lines.append(
-            f"| {r['task']} | {r['method']} | {len(r['training_seeds'])} | {r['episodes']} | "
+            f"| {r['task']} | {r['method']} | {r['train_steps']} | {minutes} | {len(r['training_seeds'])} | {r['episodes']} | "
             f"{r['success_pct']:.0f} [{r['success_ci_pct'][0]:.0f}, {r['success_ci_pct'][1]:.0f}] | {s1} | "
             f"{r['reward_mean']:.1f} [{r['reward_ci'][0]:.1f}, {r['reward_ci'][1]:.1f}] | {diff} |"
         )
@@ -103,11 +133,13 @@ def plot_success(summary: dict, path: Path) -> Path:
     fig, axes = plt.subplots(1, len(tasks), figsize=(max(4, 3.5 * len(tasks)), 3.5), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
         mine = [r for r in rows if r["task"] == task]
+        budgets = len({r["train_steps"] for r in mine}) > 1
         x = range(len(mine))
         values = [r["success_pct"] for r in mine]
         err = [[v - r["success_ci_pct"][0] for v, r in zip(values, mine)], [r["success_ci_pct"][1] - v for v, r in zip(values, mine)]]
         ax.bar(x, values, yerr=err, capsize=3, color="tab:blue")
-        ax.set_xticks(list(x), [r["method"] for r in mine], rotation=45, ha="right", fontsize=8)
+        labels = [f"{r['method']} @{r['train_steps']}" if budgets else r["method"] for r in mine]
+        ax.set_xticks(list(x), labels, rotation=45, ha="right", fontsize=8)
         ax.set_ylim(0, 100)
         ax.set_title(task, fontsize=9)
         ax.set_ylabel("success % (Wilson 95%)")
@@ -117,17 +149,98 @@ def plot_success(summary: dict, path: Path) -> Path:
     return path
 
 
+def _methods_and_colors(rows: list[dict]) -> dict[str, str]:
+    methods = sorted({r["method"] for r in rows}, key=lambda m: (m != REFERENCE, m))
+    return {m: f"C{i % 10}" for i, m in enumerate(methods)}
+
+
+def plot_success_vs_steps(summary: dict, path: Path) -> Path | None:
+    """Success (Wilson 95%) against training steps, one line per method, for the tasks that have
+    cells at more than one budget; None (and no file) when no task has."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = summary["rows"]
+    tasks = sorted(t for t in {r["task"] for r in rows} if len({r["train_steps"] for r in rows if r["task"] == t}) > 1)
+    if not tasks:
+        return None
+    colors = _methods_and_colors(rows)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(max(4.5, 4.5 * len(tasks)), 3.6), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for i, (method, color) in enumerate(colors.items()):
+            mine = sorted((r for r in rows if r["task"] == task and r["method"] == method), key=lambda r: r["train_steps"])
+            if not mine:
+                continue
+            x = [r["train_steps"] * (1 + 0.02 * (i - 1)) for r in mine]  # small offsets: bars stay readable
+            y = [r["success_pct"] for r in mine]
+            err = [[v - r["success_ci_pct"][0] for v, r in zip(y, mine)], [r["success_ci_pct"][1] - v for v, r in zip(y, mine)]]
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, color=color, label=method)
+        ax.set_xscale("log")
+        steps = sorted({r["train_steps"] for r in rows if r["task"] == task})
+        ax.set_xticks(steps, [str(s) for s in steps])
+        ax.set_xticks([], minor=True)  # no log-scale minor labels over the budgets
+        ax.set_ylim(-2, 102)
+        ax.set_xlabel("training steps (last checkpoint of a run of that length)")
+        ax.set_ylabel("success % (Wilson 95%)")
+        ax.set_title(task, fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_training_loss(summary: dict, path: Path) -> Path | None:
+    """Each cell's training loss against steps (log scale), one panel per method: the objectives
+    differ, so compare a curve's shape and budgets within a panel, not levels across panels.
+    None (and no file) when no cell carries a curve."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in summary["rows"] if r.get("train_curves")]
+    if not rows:
+        return None
+    methods = list(_methods_and_colors(rows))
+    fig, axes = plt.subplots(1, len(methods), figsize=(max(4.5, 4 * len(methods)), 3.4), squeeze=False)
+    for ax, method in zip(axes[0], methods, strict=True):
+        for r in sorted((r for r in rows if r["method"] == method), key=lambda r: (r["task"], r["train_steps"])):
+            for seed, curve in r["train_curves"].items():
+                ax.plot([c["step"] for c in curve], [c["loss"] for c in curve],
+                        label=f"{r['task']} {r['train_steps']} steps, seed {seed}")  # fmt: skip
+        ax.set_yscale("log")
+        ax.set_xlabel("step")
+        ax.set_ylabel("training loss (logged average)")
+        ax.set_title(method, fontsize=9)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def run(cfg: ReportConfig) -> dict:
     cells = load_cells(cfg.results_dir)
+    for extra in cfg.include:
+        if not Path(extra).is_dir():
+            raise FileNotFoundError(f"--include: no results directory {extra}")
+        cells += load_cells(extra)
     if not cells:
-        raise FileNotFoundError(f"no cell results (*.json) in {cfg.results_dir}")
+        raise FileNotFoundError(f"no cell results (*.json) in {[cfg.results_dir, *cfg.include]}")
     summary = summarise(cells)
+    summary["sources"] = sorted({str(Path(c["_path"]).parent) for c in cells})
     markdown = format_markdown(summary)
     out = Path(cfg.results_dir)
+    out.mkdir(parents=True, exist_ok=True)
     (out / "report.md").write_text(markdown + "\n")
     (out / "report.json").write_text(json.dumps(summary, indent=2))
     if cfg.plot:
         plot_success(summary, out / "success.png")
+        plot_success_vs_steps(summary, out / "success_vs_steps.png")
+        plot_training_loss(summary, out / "train_loss.png")
     print(markdown)
     return summary
 
