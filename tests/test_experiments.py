@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -63,6 +64,27 @@ def test_grid_definitions_are_consistent():
     spec = harness.GRIDS["fr3_long_horizon_cpu"]
     key = lambda m: harness._train_key(spec, harness.Cell("microwave-kettle", m, 0, 20))  # noqa: E731
     assert key("euler_same_nfe") == key("trajfm") != key("no_vel")
+
+
+def test_sampler_variants_share_the_training_and_change_only_inference():
+    spec = harness.GRIDS["metaworld_cpu"]
+    key = lambda m: harness._train_key(spec, harness.Cell("assembly-v3", m, 0, 20))  # noqa: E731
+    assert key("trajfm@rk4_1") == key("trajfm@euler_4") == key("trajfm") != key("consistency_fm@rk4_1")
+    assert key("ddpm@ddim_4") == key("ddpm")
+    assert harness.method_flags("trajfm@euler_4")[1] == ("--policy.solver=euler", "--policy.num_inference_steps=4")
+    assert harness.method_flags("ddpm@ddim_2")[1] == ("--policy.solver=ddim", "--policy.num_inference_steps=2")
+    for bad, message in (("trajfm@rk4", "rk4_1"), ("trajfm@ddim_4", "ddim samples"), ("ddpm@euler_4", "ddim samples"),
+                         ("dp3@rk4_1", "unknown method 'dp3'"), ("trajfm@rk4_0", "rk4_1")):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            harness.method_flags(bad)
+    # --methods swaps the grid's methods; an unknown one fails before anything runs
+    with pytest.raises(ValueError, match="trajfm@heun_4"):
+        harness.run(harness.ExperimentConfig(grid="metaworld_cpu", methods=["trajfm@heun_4"], dry_run=True))
+    status = harness.run(harness.ExperimentConfig(
+        grid="metaworld_cpu", methods=["trajfm@rk4_1"], cells=["assembly-v3__trajfm@rk4_1__seed0"], dry_run=True,
+        results_dir=Path("/nonexistent/results"),
+    ))  # fmt: skip
+    assert status == {"assembly-v3__trajfm@rk4_1__seed0": "to do"}
 
 
 def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):

@@ -5,6 +5,9 @@ real ``lerobot-train`` + ``lerobot-eval``, written as one JSON per finished cell
     lerobot-trajfm-experiment --grid=metaworld_cpu            # assembly / bin-picking / drawer-open
     lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu     # the two-phase FR3 kitchen task
     lerobot-trajfm-experiment --grid=metaworld_cpu --preset=paper --device=cuda --steps=20000
+    # closed-loop success vs NFE on the grid's trainings (reused): one RK4 step, four Euler steps
+    lerobot-trajfm-experiment --grid=metaworld_cpu --methods='[trajfm@rk4_1,trajfm@euler_4]' \
+        --cells='[assembly-v3__trajfm@rk4_1__seed0,assembly-v3__trajfm@euler_4__seed0]'
 
 How it accumulates: a cell's result lands in ``<results_dir>/<cell>.json`` only when its
 training and evaluation both finished (written to a temporary file and renamed), so a grid can be
@@ -51,6 +54,29 @@ METHODS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "euler_same_steps": ((), ("--policy.solver=euler", "--policy.num_inference_steps=30")),
     "euler_same_nfe": ((), ("--policy.solver=euler", "--policy.num_inference_steps=120")),
 }
+
+
+_VARIANT = re.compile(r"^(rk4|euler|ddim)_([1-9][0-9]*)$")
+
+
+def method_flags(method: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(lerobot-train flags, lerobot-eval flags) of a method name: one of :data:`METHODS`, or
+    ``<method>@<solver>_<steps>`` for the same training evaluated with another sampler, e.g.
+    ``trajfm@rk4_1`` (one RK4 step, 4 network calls), ``trajfm@euler_4``, ``ddpm@ddim_4``:
+    the inference-budget (NFE) study in closed loop, sharing the method's training."""
+    base, _, variant = method.partition("@")
+    if base not in METHODS:
+        raise ValueError(f"unknown method {base!r} in {method!r}; known: {sorted(METHODS)}")
+    train_flags, eval_flags = METHODS[base]
+    if not variant:
+        return train_flags, eval_flags
+    match = _VARIANT.match(variant)
+    if match is None:
+        raise ValueError(f"method {method!r}: the part after '@' must be <rk4|euler|ddim>_<steps>, e.g. rk4_1")
+    solver, steps = match.groups()
+    if (solver == "ddim") != ("--policy.objective=ddpm" in train_flags):
+        raise ValueError(f"method {method!r}: ddim samples the ddpm objective only, rk4/euler the flow objectives")
+    return train_flags, (f"--policy.solver={solver}", f"--policy.num_inference_steps={steps}")
 
 
 @dataclass(frozen=True)
@@ -118,14 +144,16 @@ class ExperimentConfig:
     batch_size: int | None = None
     preset: str | None = None
     eval_episodes: int | None = None
+    # The grid's methods instead of its own (None: the grid's), e.g. '[trajfm@rk4_1,trajfm@euler_4]'
+    # for the closed-loop NFE study on the grid's trainings (same work_dir: trainings are reused).
+    methods: list[str] | None = None
     device: str = "cpu"
     dry_run: bool = False  # list the cells and whether they are finished, run nothing
 
 
 def grid_cells(spec: GridSpec) -> list[Cell]:
-    unknown = [m for m in (*spec.methods, *spec.ablations) if m not in METHODS]
-    if unknown:
-        raise ValueError(f"unknown methods {unknown}; known: {sorted(METHODS)}")
+    for method in (*spec.methods, *spec.ablations):
+        method_flags(method)  # a clear error for an unknown name, before anything runs
     cells = [Cell(t, m, s, spec.eval_episodes) for t in spec.tasks for m in spec.methods for s in spec.seeds]
     cells += [Cell(t, m, spec.seeds[0], spec.ablation_eval_episodes) for t in spec.tasks for m in spec.ablations]
     return cells
@@ -182,7 +210,7 @@ def prepare_data(spec: GridSpec, task: str, work: Path) -> tuple[Path, dict]:
 
 
 def _train_key(spec: GridSpec, cell: Cell) -> str:
-    flags = (*METHODS[cell.method][0], *spec.extra_train_args, spec.preset, spec.steps, spec.batch_size,
+    flags = (*method_flags(cell.method)[0], *spec.extra_train_args, spec.preset, spec.steps, spec.batch_size,
              spec.aux_batch_fraction, spec.num_points)  # fmt: skip
     return hashlib.sha256(json.dumps([str(f) for f in flags]).encode()).hexdigest()[:10]
 
@@ -232,7 +260,7 @@ def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> 
         "--policy.scheduler_warmup_steps=50", f"--dataset.repo_id=local/{cell.task}_pointclouds",
         f"--dataset.root={clouds}", f"--output_dir={out}", f"--steps={spec.steps}", f"--batch_size={spec.batch_size}",
         f"--save_freq={spec.steps}", f"--log_freq={log_freq}", "--num_workers=0", f"--seed={cell.seed}",
-        *METHODS[cell.method][0], *spec.extra_train_args,
+        *method_flags(cell.method)[0], *spec.extra_train_args,
     ]  # fmt: skip
     if done.exists() and checkpoint.exists():
         record = json.loads(done.read_text())
@@ -255,7 +283,7 @@ def evaluate(spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: s
         _bin("lerobot-eval"), f"--policy.path={checkpoint}", f"--policy.device={device}", *env_args,
         f"--eval.n_episodes={cell.eval_episodes}", f"--eval.batch_size={min(spec.eval_batch_size, cell.eval_episodes)}",
         "--eval.use_async_envs=false", f"--seed={spec.eval_seed}",
-        *METHODS[cell.method][1], *spec.extra_eval_args,
+        *method_flags(cell.method)[1], *spec.extra_eval_args,
     ]  # fmt: skip
     # One directory (and log) per distinct evaluation, so cells of other budgets or grids that share
     # a cell name never overwrite each other's videos and logs.
@@ -342,7 +370,8 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
         raise ValueError(f"unknown --grid={cfg.grid!r}; choose one of {sorted(GRIDS)}")
     spec = GRIDS[cfg.grid]
     overrides = {k: v for k, v in (("steps", cfg.steps), ("batch_size", cfg.batch_size), ("preset", cfg.preset),
-                                  ("eval_episodes", cfg.eval_episodes)) if v is not None}  # fmt: skip
+                                  ("eval_episodes", cfg.eval_episodes),
+                                  ("methods", None if cfg.methods is None else tuple(cfg.methods))) if v is not None}  # fmt: skip
     spec = replace(spec, **overrides)
     results = Path(cfg.results_dir or f"docs/results/{cfg.grid}")
     work = Path(cfg.work_dir or f"outputs/experiments/{cfg.grid}")
