@@ -195,6 +195,17 @@ def test_budget_sweep_report_keeps_budgets_apart(tmp_path):
     (out / "again.json").write_text(json.dumps(cells[low / "a__ddpm.json"]))
     with pytest.raises(ValueError, match="method=ddpm steps=800 seed=0.*again.json"):
         report.run(report.ReportConfig(results_dir=out, include=[low, high]))
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- trajfm-benchmark:experiments -->\nold\n<!-- /trajfm-benchmark:experiments -->\nrest\n")
+    (out / "again.json").unlink()
+    report.run(report.ReportConfig(results_dir=out, include=[low, high], readme=readme, plot=False))
+    text = readme.read_text()
+    assert text.startswith("intro\n") and text.endswith("rest\n") and "old" not in text
+    assert "| assembly-v3 | trajfm | 2400 |" in text and str(high) in text
+    readme.write_text("no markers\n")
+    with pytest.raises(ValueError, match="trajfm-benchmark:experiments"):
+        report.run(report.ReportConfig(results_dir=out, include=[low, high], readme=readme, plot=False))
+    assert readme.read_text() == "no markers\n"
     with pytest.raises(FileNotFoundError, match="no results directory"):
         report.run(report.ReportConfig(results_dir=out, include=[tmp_path / "missing"]))
 

@@ -37,6 +37,12 @@ class ReportConfig:
     # budgets (``--steps``): rows are kept apart by their training steps.
     include: list[Path] = field(default_factory=list)
     plot: bool = True
+    # Also write the table between ``<!-- trajfm-benchmark:experiments -->`` and
+    # ``<!-- /trajfm-benchmark:experiments -->`` in this file (the README's headline table).
+    readme: Path | None = None
+
+
+README_SECTION = "experiments"
 
 
 def load_cells(results_dir: Path) -> list[dict]:
@@ -222,7 +228,28 @@ def plot_training_loss(summary: dict, path: Path) -> Path | None:
     return path
 
 
+def _readme_text(readme: Path) -> str:
+    text = readme.read_text()
+    marker = f"<!-- trajfm-benchmark:{README_SECTION} -->"
+    if marker not in text or f"<!-- /trajfm-benchmark:{README_SECTION} -->" not in text:
+        raise ValueError(f"--readme={readme}: no {marker} ... <!-- /trajfm-benchmark:{README_SECTION} --> section to fill")
+    return text
+
+
+def write_readme_table(readme: Path, markdown: str, sources: list[str]) -> None:
+    """Put the report's table into ``readme`` between the experiments markers (which must exist:
+    nothing else in the file changes)."""
+    from ..scripts.benchmark_report import replace_sections
+
+    text = _readme_text(readme)
+    names = ", ".join(f"`{s}`" for s in sources)
+    body = f"{markdown}\n\n(`lerobot-trajfm-experiment-report`, from the cells in {names}.)"
+    readme.write_text(replace_sections(text, {README_SECTION: body}))
+
+
 def run(cfg: ReportConfig) -> dict:
+    if cfg.readme is not None:
+        _readme_text(Path(cfg.readme))  # fail before writing anything
     cells = load_cells(cfg.results_dir)
     for extra in cfg.include:
         if not Path(extra).is_dir():
@@ -237,6 +264,8 @@ def run(cfg: ReportConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.md").write_text(markdown + "\n")
     (out / "report.json").write_text(json.dumps(summary, indent=2))
+    if cfg.readme is not None:
+        write_readme_table(Path(cfg.readme), markdown, summary["sources"])
     if cfg.plot:
         plot_success(summary, out / "success.png")
         plot_success_vs_steps(summary, out / "success_vs_steps.png")
