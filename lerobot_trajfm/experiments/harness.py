@@ -335,6 +335,7 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
     from ..scripts.main_job import kept_demo_seeds
     from .initial_states import held_out_report
 
+    commit = git_commit()  # the code that runs this cell (HEAD may move while it runs)
     clouds, data_times = prepare_data(spec, cell.task, work)
     checkpoint, training, train_cmd = train(spec, cell, clouds, work, device)
     evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device)
@@ -344,7 +345,7 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
         "cell": asdict(cell) | {"name": cell.name},
         "grid": asdict(spec),
         "device": device,
-        "git_commit": git_commit(),
+        "git_commit": commit,
         "machine": machine(),
         "versions": _versions(),
         # train_s: the training's own wall-clock, also when this cell reused it (older trainings
