@@ -70,7 +70,7 @@ def test_sampler_variants_share_the_training_and_change_only_inference():
     spec = harness.GRIDS["metaworld_cpu"]
     key = lambda m: harness._train_key(spec, harness.Cell("assembly-v3", m, 0, 20))  # noqa: E731
     assert key("trajfm@rk4_1") == key("trajfm@euler_4") == key("trajfm") != key("consistency_fm@rk4_1")
-    assert key("ddpm@ddim_4") == key("ddpm")
+    assert key("ddpm@ddim_4") == key("ddpm") and key("flowpolicy") != key("consistency_fm")
     assert harness.method_flags("trajfm@euler_4")[1] == ("--policy.solver=euler", "--policy.num_inference_steps=4")
     assert harness.method_flags("ddpm@ddim_2")[1] == ("--policy.solver=ddim", "--policy.num_inference_steps=2")
     for bad, message in (("trajfm@rk4", "rk4_1"), ("trajfm@ddim_4", "ddim samples"), ("ddpm@euler_4", "ddim samples"),

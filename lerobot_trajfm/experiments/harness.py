@@ -46,6 +46,11 @@ METHODS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "trajfm": ((), ()),
     "consistency_fm": (("--policy.objective=consistency_fm",), ()),
     "ddpm": (("--policy.objective=ddpm",), ()),
+    # Consistency FM with FlowPolicy's published hyperparameters (its config/flowpolicy.yaml: K = 2,
+    # delta = 1e-2, alpha = 1e-5, eps = 1e-2, one Euler step) instead of the values the paper states
+    # for it (delta = 0.7, alpha = 0.8, which `consistency_fm` and trajfm's L_CFM use).
+    "flowpolicy": (("--policy.objective=consistency_fm", "--policy.cfm_segments=2", "--policy.cfm_delta=0.01",
+                    "--policy.cfm_alpha=1e-5", "--policy.cfm_eps=0.01"), ()),  # fmt: skip
     "no_multistep": (("--policy.lambda_multistep=0",), ()),
     "no_vel": (("--policy.lambda_vel=0",), ()),
     "shared_pointnet": (("--policy.share_point_encoders=true",), ()),  # one PointNet, each view apart
