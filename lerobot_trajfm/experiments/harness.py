@@ -312,11 +312,14 @@ def evaluate(spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: s
 
 
 def git_commit() -> str | None:
-    """HEAD of the checkout this package runs from (with "-dirty" for uncommitted changes), or None."""
+    """HEAD of the checkout this package runs from (with "-dirty" for uncommitted changes to tracked
+    files; new untracked files, e.g. results being written, do not count), or None."""
     try:
         root = Path(__file__).resolve().parents[2]
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True
+        ).stdout.strip()
         return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return None
