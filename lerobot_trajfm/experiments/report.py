@@ -207,7 +207,8 @@ def plot_training_loss(summary: dict, path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [r for r in summary["rows"] if r.get("train_curves")]
+    # a sampler variant (method@solver_steps) shares its method's training: drawn once
+    rows = [r for r in summary["rows"] if r.get("train_curves") and "@" not in r["method"]]
     if not rows:
         return None
     methods = list(_methods_and_colors(rows))
@@ -219,7 +220,7 @@ def plot_training_loss(summary: dict, path: Path) -> Path | None:
                         label=f"{r['task']} {r['train_steps']} steps, seed {seed}")  # fmt: skip
         ax.set_yscale("log")
         ax.set_xlabel("step")
-        ax.set_ylabel("training loss (logged average)")
+        ax.set_ylabel("training loss (logged average, 3 decimals)")
         ax.set_title(method, fontsize=9)
         ax.legend(fontsize=6)
     fig.tight_layout()
