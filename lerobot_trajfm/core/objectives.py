@@ -139,9 +139,15 @@ def consistency_fm_loss(
 
     r = min(t + delta, 1); both x_t and x_r are stepped (Euler, eq. 4) to tau(t), the end of
     t's segment, and must agree in position and (weighted by alpha) in velocity.
-    As in the Consistency-FM / FlowPolicy code: the r branch is a stop-gradient target
-    (``stop_gradient_target``), and where r reaches the boundary 1 its Euler step is
-    replaced by the exact path point at tau(t).
+    Where r reaches the boundary 1 its Euler step is replaced by the exact path point at tau(t)
+    (as in the Consistency-FM and FlowPolicy code). The r branch is a stop-gradient target with
+    ``stop_gradient_target`` (Consistency-FM's code evaluates it under ``no_grad``; FlowPolicy's
+    code backpropagates through it: ``stop_gradient_target=False``).
+
+    Known difference from both reference codes: they apply the velocity term only where
+    ``tau(t) - t > 1.01 * delta`` (r inside t's segment); the paper's eq. (5) has no such mask and
+    neither does this function. With the paper's delta = 0.7 > 1/K that mask would switch the
+    velocity term off everywhere; with FlowPolicy's alpha = 1e-5 it hardly matters.
     """
     r = (t + delta).clamp(max=1.0)
     tau = segment_end(t, num_segments)
