@@ -132,6 +132,20 @@ def test_consistency_fm_hand_values():
     assert run(obj.consistency_fm_loss(x0, x1, times(0.1)), field_identity) == pytest.approx(expected)
 
 
+def test_consistency_fm_velocity_mask_of_the_reference_codes():
+    x0, x1 = scalar(0.0), scalar(1.0)
+    ft = 0.1 + (1 / 3 - 0.1) * 0.1
+    # delta = 0.7: r = 0.8 leaves t = 0.1's segment (tau - t = 0.233 < 0.707), so the mask drops the
+    # velocity term and only the position term is left
+    masked = obj.consistency_fm_loss(x0, x1, times(0.1), velocity_mask=True)
+    assert run(masked, field_identity) == pytest.approx((ft - (0.8 + (1 / 3 - 0.8) * 0.8)) ** 2)
+    # delta = 0.1: r = 0.2 stays inside (0.233 > 0.101): the velocity term counts, mask or not
+    for mask in (True, False):
+        loss = obj.consistency_fm_loss(x0, x1, times(0.1), delta=0.1, velocity_mask=mask)
+        fr = 0.2 + (1 / 3 - 0.2) * 0.2
+        assert run(loss, field_identity) == pytest.approx((ft - fr) ** 2 + 0.8 * (0.1 - 0.2) ** 2)
+
+
 def test_consistency_fm_stop_gradient_target():
     x0, x1 = scalar(0.0), scalar(1.0)
     theta = torch.tensor(0.3, dtype=torch.float64, requires_grad=True)

@@ -132,6 +132,7 @@ def consistency_fm_loss(
     delta: float = 0.7,
     alpha: float = 0.8,
     stop_gradient_target: bool = True,
+    velocity_mask: bool = False,
     valid: Tensor | None = None,
     reduction: str = "mean",
 ) -> Objective:
@@ -144,10 +145,10 @@ def consistency_fm_loss(
     ``stop_gradient_target`` (Consistency-FM's code evaluates it under ``no_grad``; FlowPolicy's
     code backpropagates through it: ``stop_gradient_target=False``).
 
-    Known difference from both reference codes: they apply the velocity term only where
-    ``tau(t) - t > 1.01 * delta`` (r inside t's segment); the paper's eq. (5) has no such mask and
-    neither does this function. With the paper's delta = 0.7 > 1/K that mask would switch the
-    velocity term off everywhere; with FlowPolicy's alpha = 1e-5 it hardly matters.
+    ``velocity_mask``: both reference codes apply the velocity term only where
+    ``tau(t) - t > 1.01 * delta`` (r inside t's segment); the paper's eq. (5) has no such mask, so
+    it is off by default. With the paper's delta = 0.7 > 1/K the mask switches the velocity term
+    off everywhere.
     """
     r = (t + delta).clamp(max=1.0)
     tau = segment_end(t, num_segments)
@@ -160,6 +161,8 @@ def consistency_fm_loss(
     fr = xr + (tau - r)[:, None, None] * vr
     at_boundary = (r >= 1.0)[:, None, None]
     fr = torch.where(at_boundary, interpolate(x0, x1, tau), fr)
+    if velocity_mask:  # no velocity term (and no gradient from it) where r leaves t's segment
+        vt = torch.where(((tau - t) > 1.01 * delta)[:, None, None], vt, vr)
     return masked_mse(ft, fr, valid, reduction) + alpha * masked_mse(vt, vr, valid, reduction)
 
 

@@ -41,6 +41,9 @@ import draccus
 
 logger = logging.getLogger(__name__)
 
+_FLOWPOLICY = ("--policy.objective=consistency_fm", "--policy.cfm_segments=2", "--policy.cfm_delta=0.01",
+               "--policy.cfm_alpha=1e-5", "--policy.cfm_eps=0.01")  # fmt: skip
+
 # method name -> (lerobot-train flags, lerobot-eval flags). Ablations of section VI-D.
 METHODS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "trajfm": ((), ()),
@@ -48,12 +51,11 @@ METHODS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "ddpm": (("--policy.objective=ddpm",), ()),
     # Consistency FM with FlowPolicy's published hyperparameters (its config/flowpolicy.yaml: K = 2,
     # delta = 1e-2, alpha = 1e-5, eps = 1e-2, one Euler step) instead of the values the paper states
-    # for it (delta = 0.7, alpha = 0.8, which `consistency_fm` and trajfm's L_CFM use). Only the
-    # hyperparameters: the loss is this package's L_CFM (stop-gradient target as in Consistency-FM's
-    # code; FlowPolicy's code backpropagates through it, and masks the velocity term, see
-    # core.objectives.consistency_fm_loss).
-    "flowpolicy": (("--policy.objective=consistency_fm", "--policy.cfm_segments=2", "--policy.cfm_delta=0.01",
-                    "--policy.cfm_alpha=1e-5", "--policy.cfm_eps=0.01"), ()),  # fmt: skip
+    # for it (delta = 0.7, alpha = 0.8, which `consistency_fm` and trajfm's L_CFM use), with
+    # Consistency-FM's stop-gradient target; `flowpolicy_code` also as FlowPolicy's code computes
+    # the loss (gradient through both branches, the velocity-term mask).
+    "flowpolicy": (_FLOWPOLICY, ()),
+    "flowpolicy_code": ((*_FLOWPOLICY, "--policy.cfm_stop_gradient=false", "--policy.cfm_velocity_mask=true"), ()),
     "no_multistep": (("--policy.lambda_multistep=0",), ()),
     "no_vel": (("--policy.lambda_vel=0",), ()),
     "shared_pointnet": (("--policy.share_point_encoders=true",), ()),  # one PointNet, each view apart

@@ -56,7 +56,10 @@ class TrajFMConfig(PreTrainedConfig):
         cfm_segments: K, segments of [0, 1] in L_CFM (not stated in the paper; 3 as L_multistep).
         cfm_delta: delta, r = min(t + delta, 1). cfm_alpha: weight of the velocity term of
             eq. (5). cfm_eps: t ~ U[eps, 1].
-        cfm_stop_gradient: treat the r branch of L_CFM as a fixed target (Consistency-FM code).
+        cfm_stop_gradient: treat the r branch of L_CFM as a fixed target (Consistency-FM code;
+            FlowPolicy's code backpropagates through it).
+        cfm_velocity_mask: apply L_CFM's velocity term only where r stays inside t's segment,
+            tau(t) - t > 1.01 delta, as both reference codes do (off: eq. 5 as the paper prints it).
         multistep_steps: S, Euler steps per segment in L_multistep (eq. 9).
         multistep_segments: K, independent segments per sample in L_multistep.
         vel_points: S, evenly spaced times on one path in L_vel (eq. 11).
@@ -134,6 +137,7 @@ class TrajFMConfig(PreTrainedConfig):
     cfm_alpha: float = 0.8
     cfm_eps: float = 5e-3
     cfm_stop_gradient: bool = True
+    cfm_velocity_mask: bool = False
     multistep_steps: int = 4
     multistep_segments: int = 3
     vel_points: int = 5

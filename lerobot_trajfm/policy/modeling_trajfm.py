@@ -139,7 +139,8 @@ class TrajFMModel(nn.Module):
             "loss_cfm": obj.consistency_fm_loss(
                 x0, x1, obj.sample_cfm_times(batch, c.cfm_eps, device=device, generator=g),
                 num_segments=c.cfm_segments, delta=c.cfm_delta, alpha=c.cfm_alpha,
-                stop_gradient_target=c.cfm_stop_gradient, valid=valid, reduction=reduction,
+                stop_gradient_target=c.cfm_stop_gradient, velocity_mask=c.cfm_velocity_mask, valid=valid,
+                reduction=reduction,
             )
         }  # fmt: skip
         if c.objective != "trajfm":

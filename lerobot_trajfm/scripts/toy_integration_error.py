@@ -110,6 +110,7 @@ def toy_objectives(x0: Tensor, x1: Tensor, objective: str, c, generator: torch.G
         "loss_cfm": obj.consistency_fm_loss(
             x0, x1, obj.sample_cfm_times(b, c.cfm_eps, generator=generator), num_segments=c.cfm_segments,
             delta=c.cfm_delta, alpha=c.cfm_alpha, stop_gradient_target=c.cfm_stop_gradient,
+            velocity_mask=c.cfm_velocity_mask,
         )
     }  # fmt: skip
     if objective == "trajfm":
