@@ -56,6 +56,8 @@ METHODS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # the loss (gradient through both branches, the velocity-term mask).
     "flowpolicy": (_FLOWPOLICY, ()),
     "flowpolicy_code": ((*_FLOWPOLICY, "--policy.cfm_stop_gradient=false", "--policy.cfm_velocity_mask=true"), ()),
+    # trajfm whose L_CFM term takes FlowPolicy's hyperparameters (the four added terms unchanged)
+    "trajfm_flowpolicy_cfm": (_FLOWPOLICY[1:], ()),
     "no_multistep": (("--policy.lambda_multistep=0",), ()),
     "no_vel": (("--policy.lambda_vel=0",), ()),
     "shared_pointnet": (("--policy.share_point_encoders=true",), ()),  # one PointNet, each view apart
