@@ -128,11 +128,31 @@ def format_markdown(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_success(summary: dict, path: Path) -> Path:
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _wilson_yerr(rows: list[dict]) -> list[list[float]]:
+    """matplotlib's asymmetric error bars (below, above) of each row's success Wilson interval."""
+    return [[r["success_pct"] - r["success_ci_pct"][0] for r in rows], [r["success_ci_pct"][1] - r["success_pct"] for r in rows]]
+
+
+def plot_success(summary: dict, path: Path) -> Path:
+    plt = _pyplot()
 
     rows = summary["rows"]
     tasks = sorted({r["task"] for r in rows})
@@ -142,17 +162,13 @@ def plot_success(summary: dict, path: Path) -> Path:
         budgets = len({r["train_steps"] for r in mine}) > 1
         x = range(len(mine))
         values = [r["success_pct"] for r in mine]
-        err = [[v - r["success_ci_pct"][0] for v, r in zip(values, mine)], [r["success_ci_pct"][1] - v for v, r in zip(values, mine)]]
-        ax.bar(x, values, yerr=err, capsize=3, color="tab:blue")
+        ax.bar(x, values, yerr=_wilson_yerr(mine), capsize=3, color="tab:blue")
         labels = [f"{r['method']} @{r['train_steps']}" if budgets else r["method"] for r in mine]
         ax.set_xticks(list(x), labels, rotation=45, ha="right", fontsize=8)
         ax.set_ylim(0, 100)
         ax.set_title(task, fontsize=9)
         ax.set_ylabel("success % (Wilson 95%)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _methods_and_colors(rows: list[dict]) -> dict[str, str]:
@@ -163,10 +179,7 @@ def _methods_and_colors(rows: list[dict]) -> dict[str, str]:
 def plot_success_vs_steps(summary: dict, path: Path) -> Path | None:
     """Success (Wilson 95%) against training steps, one line per method, for the tasks that have
     cells at more than one budget; None (and no file) when no task has."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     rows = summary["rows"]
     tasks = sorted(t for t in {r["task"] for r in rows} if len({r["train_steps"] for r in rows if r["task"] == t}) > 1)
@@ -181,8 +194,7 @@ def plot_success_vs_steps(summary: dict, path: Path) -> Path | None:
                 continue
             x = [r["train_steps"] * (1 + 0.02 * (i - 1)) for r in mine]  # small offsets: bars stay readable
             y = [r["success_pct"] for r in mine]
-            err = [[v - r["success_ci_pct"][0] for v, r in zip(y, mine)], [r["success_ci_pct"][1] - v for v, r in zip(y, mine)]]
-            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, color=color, label=method)
+            ax.errorbar(x, y, yerr=_wilson_yerr(mine), marker="o", capsize=3, color=color, label=method)
         ax.set_xscale("log")
         steps = sorted({r["train_steps"] for r in rows if r["task"] == task})
         ax.set_xticks(steps, [str(s) for s in steps])
@@ -192,20 +204,14 @@ def plot_success_vs_steps(summary: dict, path: Path) -> Path | None:
         ax.set_ylabel("success % (Wilson 95%)")
         ax.set_title(task, fontsize=9)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_training_loss(summary: dict, path: Path) -> Path | None:
     """Each cell's training loss against steps (log scale), one panel per method: the objectives
     differ, so compare a curve's shape and budgets within a panel, not levels across panels.
     None (and no file) when no cell carries a curve."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     # a sampler variant (method@solver_steps) shares its method's training: drawn once
     rows = [r for r in summary["rows"] if r.get("train_curves") and "@" not in r["method"]]
@@ -223,10 +229,7 @@ def plot_training_loss(summary: dict, path: Path) -> Path | None:
         ax.set_ylabel("training loss (logged average, 3 decimals)")
         ax.set_title(method, fontsize=9)
         ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _readme_text(readme: Path) -> str:
