@@ -153,6 +153,9 @@ class ExperimentConfig:
     cells: list[str] = field(default_factory=list)  # run only these cell names (default: all)
     # Overrides of the grid's budget (None: the grid's value); results record what ran.
     steps: int | None = None
+    # Demos recorded per task (None: the grid's). Another count gets its own data directory and
+    # trainings, so cells of different demo counts in one work_dir never share either.
+    num_demos: int | None = None
     batch_size: int | None = None
     preset: str | None = None
     eval_episodes: int | None = None
@@ -198,7 +201,7 @@ def prepare_data(spec: GridSpec, task: str, work: Path) -> tuple[Path, dict]:
     """Demos and clouds of ``task``, once per grid work dir (atomic: the writers move into place)."""
     from ..scripts.main_job import FR3_KITCHEN_CROP_MAX, FR3_KITCHEN_CROP_MIN, is_fr3_kitchen_task
 
-    data = work / "data" / task
+    data = work / "data" / _data_name(spec, task)
     demos, clouds = data / "demos_rgbd", data / "demos_pointclouds"
     times = {}
     fr3 = is_fr3_kitchen_task(task)
@@ -221,9 +224,22 @@ def prepare_data(spec: GridSpec, task: str, work: Path) -> tuple[Path, dict]:
     return clouds, times
 
 
+_DEFAULT_DATA = (GridSpec.__dataclass_fields__["num_demos"].default, GridSpec.__dataclass_fields__["demo_seed"].default)
+
+
+def _data_name(spec: GridSpec, task: str) -> str:
+    """``<task>`` for the default demos (10, seeds from 0: the names earlier runs used), else
+    ``<task>__<N>demos_seed<S>``."""
+    if (spec.num_demos, spec.demo_seed) == _DEFAULT_DATA:
+        return task
+    return f"{task}__{spec.num_demos}demos_seed{spec.demo_seed}"
+
+
 def _train_key(spec: GridSpec, cell: Cell) -> str:
     flags = (*method_flags(cell.method)[0], *spec.extra_train_args, spec.preset, spec.steps, spec.batch_size,
              spec.aux_batch_fraction, spec.num_points)  # fmt: skip
+    if (spec.num_demos, spec.demo_seed) != _DEFAULT_DATA:  # the default's keys stay those of earlier runs
+        flags = (*flags, _data_name(spec, cell.task))
     return hashlib.sha256(json.dumps([str(f) for f in flags]).encode()).hexdigest()[:10]
 
 
@@ -385,7 +401,9 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
     if cfg.grid not in GRIDS:
         raise ValueError(f"unknown --grid={cfg.grid!r}; choose one of {sorted(GRIDS)}")
     spec = GRIDS[cfg.grid]
-    overrides = {k: v for k, v in (("steps", cfg.steps), ("batch_size", cfg.batch_size), ("preset", cfg.preset),
+    if cfg.num_demos is not None and cfg.num_demos < 1:
+        raise ValueError(f"--num_demos must be >= 1, got {cfg.num_demos}")
+    overrides = {k: v for k, v in (("steps", cfg.steps), ("num_demos", cfg.num_demos), ("batch_size", cfg.batch_size), ("preset", cfg.preset),
                                   ("eval_episodes", cfg.eval_episodes),
                                   ("methods", None if cfg.methods is None else tuple(cfg.methods))) if v is not None}  # fmt: skip
     spec = replace(spec, **overrides)
