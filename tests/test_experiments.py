@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +65,20 @@ def test_grid_definitions_are_consistent():
     spec = harness.GRIDS["fr3_long_horizon_cpu"]
     key = lambda m: harness._train_key(spec, harness.Cell("microwave-kettle", m, 0, 20))  # noqa: E731
     assert key("euler_same_nfe") == key("trajfm") != key("no_vel")
+
+
+def test_num_demos_override_gets_its_own_data_and_trainings():
+    spec = harness.GRIDS["fr3_long_horizon_cpu"]
+    cell = harness.Cell("microwave-kettle", "trajfm", 0, 20)
+    more = replace(spec, num_demos=20)
+    # the default keeps the names earlier runs used; another count never shares data or a training
+    assert harness._data_name(spec, "microwave-kettle") == "microwave-kettle"
+    assert harness._data_name(more, "microwave-kettle") == "microwave-kettle__20demos_seed0"
+    assert harness._data_name(replace(spec, demo_seed=5), "microwave-kettle") == "microwave-kettle__10demos_seed5"
+    assert harness._train_key(more, cell) != harness._train_key(spec, cell)
+    assert harness._train_key(replace(spec, steps=spec.steps), cell) == harness._train_key(spec, cell)
+    with pytest.raises(ValueError, match="--num_demos"):
+        harness.run(harness.ExperimentConfig(grid="fr3_long_horizon_cpu", num_demos=0, dry_run=True))
 
 
 def test_sampler_variants_share_the_training_and_change_only_inference():
