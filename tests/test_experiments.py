@@ -81,6 +81,21 @@ def test_num_demos_override_gets_its_own_data_and_trainings():
         harness.run(harness.ExperimentConfig(grid="fr3_long_horizon_cpu", num_demos=0, dry_run=True))
 
 
+def test_eval_checkpoints_add_cells_and_save_what_they_evaluate():
+    spec = replace(harness.GRIDS["fr3_long_horizon_cpu"], steps=2400, eval_checkpoints=(1600, 800))
+    names = [c.name for c in harness.grid_cells(spec) if c.method == "trajfm" and c.seed == 0]
+    assert names == ["microwave-kettle__trajfm__seed0__step800", "microwave-kettle__trajfm__seed0__step1600",
+                     "microwave-kettle__trajfm__seed0"]  # fmt: skip
+    assert not any(c.checkpoint for c in harness.grid_cells(spec) if c.method == "no_vel")  # ablations: last only
+    assert harness._save_freq(spec) == 800 and harness._save_freq(replace(spec, eval_checkpoints=(1000,))) == 200
+    cell = harness.Cell("microwave-kettle", "trajfm", 0, 20)
+    plain = replace(spec, eval_checkpoints=())
+    assert harness._save_freq(plain) == 2400 and harness._train_key(spec, cell) != harness._train_key(plain, cell)
+    for bad in ((2400,), (0,), (3000,)):
+        with pytest.raises(ValueError, match="eval_checkpoints"):
+            harness.grid_cells(replace(spec, eval_checkpoints=bad))
+
+
 def test_sampler_variants_share_the_training_and_change_only_inference():
     spec = harness.GRIDS["metaworld_cpu"]
     key = lambda m: harness._train_key(spec, harness.Cell("assembly-v3", m, 0, 20))  # noqa: E731
@@ -135,6 +150,18 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     rows = {r["method"]: r for r in summary["rows"]}
     assert set(rows) == {"trajfm", "consistency_fm"} and rows["consistency_fm"]["trajfm_minus_this_success_pct"]["n_pairs"] == 2
     assert (results / "report.md").exists() and (results / "success.png").stat().st_size > 1000
+    # an intermediate checkpoint (--eval_checkpoints): its own cell, from a training that saved it
+    name = "drawer-open-v3__trajfm__seed0__step2"
+    cfg = harness.ExperimentConfig(grid="smoke", results_dir=results, work_dir=work, eval_checkpoints=[2], cells=[name])
+    assert harness.run(cfg) == {name: "ran"}
+    cell = json.loads((results / f"{name}.json").read_text())
+    policy_path = next(a for a in cell["commands"]["eval"] if a.startswith("--policy.path="))
+    assert cell["checkpoint_evaluated"] == 2 and policy_path.endswith("checkpoints/000002/pretrained_model")
+    assert "--save_freq=2" in cell["commands"]["train"] and not cell["train_shared_with_earlier_cell"]
+    done = json.loads((Path(policy_path.split("=", 1)[1]).parents[2] / "trajfm_train_done.json").read_text())
+    assert cell["wall_clock_s"]["train_s"] == pytest.approx(done["seconds"] / 2)
+    rows = {(r["method"], r["train_steps"], r["run_steps"]) for r in report.run(report.ReportConfig(results_dir=results))["rows"]}
+    assert ("trajfm", 2, 4) in rows and ("trajfm", 4, 4) in rows
 
 
 def test_initial_state_comparison_known_values():
@@ -181,6 +208,41 @@ def _fake_cell(method: str, steps: int, successes: list[bool], seed: int = 0, cu
         "episodes": [{"seed": 100000 + i, "sum_reward": float(ok), "max_reward": 1.0, "success": ok}
                      for i, ok in enumerate(successes)],
     }  # fmt: skip
+
+
+def test_intermediate_checkpoints_are_rows_of_their_own(tmp_path):
+    """A checkpoint at step 800 of a 2400-step run is not a run of 800 steps: separate rows, paired
+    differences only between rows of the same kind, a dashed curve along the run."""
+    out = tmp_path / "r"
+    out.mkdir()
+    cells = {
+        "t800": _fake_cell("trajfm", 800, [True, False]),
+        "d800": _fake_cell("ddpm", 800, [True, True]),
+        "t2400": _fake_cell("trajfm", 2400, [True, True]),
+        "t2400_800": _fake_cell("trajfm", 2400, [False, False]) | {"checkpoint_evaluated": 800},
+        "d2400_800": _fake_cell("ddpm", 2400, [True, False]),
+    }
+    for name in ("t2400_800", "d2400_800"):
+        cells[name]["cell"]["checkpoint"] = 800
+        cells[name]["wall_clock_s"]["train_s"] = 20.0  # pro rata, as the harness writes it
+    for name, cell in cells.items():
+        (out / f"{name}.json").write_text(json.dumps(cell))
+    summary = report.run(report.ReportConfig(results_dir=out))
+    rows = {(r["method"], r["train_steps"], r["run_steps"]): r for r in summary["rows"]}
+    assert set(rows) == {("trajfm", 800, 800), ("ddpm", 800, 800), ("trajfm", 2400, 2400), ("trajfm", 800, 2400),
+                         ("ddpm", 800, 2400)}  # fmt: skip
+    # trajfm - ddpm at 800 of 2400: (0 - 1, 0 - 0) -> -50; at a run of 800: (1 - 1, 0 - 1) -> -50 too,
+    # but from its own pairs
+    assert rows[("ddpm", 800, 2400)]["trajfm_minus_this_success_pct"]["mean"] == pytest.approx(-50)
+    assert rows[("ddpm", 800, 800)]["trajfm_minus_this_success_pct"]["mean"] == pytest.approx(-50)
+    assert rows[("trajfm", 800, 2400)]["successes"] == 0 and rows[("trajfm", 800, 800)]["successes"] == 1
+    assert "| assembly-v3 | trajfm | 800 of 2400 | 0.3 |" in (out / "report.md").read_text()
+    lines = report._step_series([r for r in summary["rows"] if r["task"] == "assembly-v3"], "trajfm")
+    assert [(label, [r["train_steps"] for r in line], curve) for label, line, curve in lines] == [
+        ("trajfm", [800, 2400], False), ("trajfm, checkpoints of one 2400-step run", [800, 2400], True)]  # fmt: skip
+    assert (out / "success_vs_steps.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match=r"steps=800 \(of 2400\)"):
+        report.summarise([cells["t2400_800"], cells["t2400_800"]])
 
 
 def test_budget_sweep_report_keeps_budgets_apart(tmp_path):

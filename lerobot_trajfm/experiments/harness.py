@@ -8,6 +8,8 @@ real ``lerobot-train`` + ``lerobot-eval``, written as one JSON per finished cell
     # closed-loop success vs NFE on the grid's trainings (reused): one RK4 step, four Euler steps
     lerobot-trajfm-experiment --grid=metaworld_cpu --methods='[trajfm@rk4_1,trajfm@euler_4]' \
         --cells='[assembly-v3__trajfm@rk4_1__seed0,assembly-v3__trajfm@euler_4__seed0]'
+    # success vs training time along one run: its checkpoints at 800 and 1600 steps evaluated too
+    lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu --steps=2400 --eval_checkpoints='[800,1600]'
 
 How it accumulates: a cell's result lands in ``<results_dir>/<cell>.json`` only when its
 training and evaluation both finished (written to a temporary file and renamed), so a grid can be
@@ -27,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import os
 import platform
 import re
@@ -112,6 +115,10 @@ class GridSpec:
     extra_eval_args: tuple[str, ...] = ()
     ablations: tuple[str, ...] = ()  # methods run at the first seed only
     ablation_eval_episodes: int = 20
+    # Training steps (< steps) whose checkpoints are also evaluated, for the methods' cells (not the
+    # ablations'): success against training time along one run (its schedule unchanged), each in a
+    # cell of its own, ``<cell>__step<N>``. Empty: only the last checkpoint.
+    eval_checkpoints: tuple[int, ...] = ()
 
 
 GRIDS: dict[str, GridSpec] = {
@@ -139,10 +146,12 @@ class Cell:
     method: str
     seed: int
     eval_episodes: int
+    checkpoint: int | None = None  # the training step evaluated; None: the last checkpoint
 
     @property
     def name(self) -> str:
-        return f"{self.task}__{self.method}__seed{self.seed}"
+        name = f"{self.task}__{self.method}__seed{self.seed}"
+        return name if self.checkpoint is None else f"{name}__step{self.checkpoint}"
 
 
 @dataclass
@@ -162,6 +171,9 @@ class ExperimentConfig:
     # The grid's methods instead of its own (None: the grid's), e.g. '[trajfm@rk4_1,trajfm@euler_4]'
     # for the closed-loop NFE study on the grid's trainings (same work_dir: trainings are reused).
     methods: list[str] | None = None
+    # Also evaluate these intermediate checkpoints of each method's training (None: the grid's),
+    # e.g. '[800,1600]' with --steps=2400: success vs training time along one run.
+    eval_checkpoints: list[int] | None = None
     device: str = "cpu"
     dry_run: bool = False  # list the cells and whether they are finished, run nothing
 
@@ -169,9 +181,18 @@ class ExperimentConfig:
 def grid_cells(spec: GridSpec) -> list[Cell]:
     for method in (*spec.methods, *spec.ablations):
         method_flags(method)  # a clear error for an unknown name, before anything runs
-    cells = [Cell(t, m, s, spec.eval_episodes) for t in spec.tasks for m in spec.methods for s in spec.seeds]
+    bad = [c for c in spec.eval_checkpoints if not 0 < c < spec.steps]
+    if bad:
+        raise ValueError(f"eval_checkpoints {bad}: each must lie strictly between 0 and the {spec.steps} training steps")
+    cells = [Cell(t, m, s, spec.eval_episodes, c) for t in spec.tasks for m in spec.methods for s in spec.seeds
+             for c in (*sorted(set(spec.eval_checkpoints)), None)]  # fmt: skip
     cells += [Cell(t, m, spec.seeds[0], spec.ablation_eval_episodes) for t in spec.tasks for m in spec.ablations]
     return cells
+
+
+def _save_freq(spec: GridSpec) -> int:
+    """lerobot-train saves every ``save_freq`` steps and at the end: every checkpoint asked for."""
+    return math.gcd(spec.steps, *spec.eval_checkpoints)
 
 
 def _bin(name: str) -> str:
@@ -240,6 +261,8 @@ def _train_key(spec: GridSpec, cell: Cell) -> str:
              spec.aux_batch_fraction, spec.num_points)  # fmt: skip
     if (spec.num_demos, spec.demo_seed) != _DEFAULT_DATA:  # the default's keys stay those of earlier runs
         flags = (*flags, _data_name(spec, cell.task))
+    if spec.eval_checkpoints:  # the same weights, but a training saved only at its end lacks the others
+        flags = (*flags, f"save_freq={_save_freq(spec)}")
     return hashlib.sha256(json.dumps([str(f) for f in flags]).encode()).hexdigest()[:10]
 
 
@@ -287,7 +310,7 @@ def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> 
         f"--policy.aux_batch_fraction={spec.aux_batch_fraction}", "--policy.push_to_hub=false",
         "--policy.scheduler_warmup_steps=50", f"--dataset.repo_id=local/{cell.task}_pointclouds",
         f"--dataset.root={clouds}", f"--output_dir={out}", f"--steps={spec.steps}", f"--batch_size={spec.batch_size}",
-        f"--save_freq={spec.steps}", f"--log_freq={log_freq}", "--num_workers=0", f"--seed={cell.seed}",
+        f"--save_freq={_save_freq(spec)}", f"--log_freq={log_freq}", "--num_workers=0", f"--seed={cell.seed}",
         *method_flags(cell.method)[0], *spec.extra_train_args,
     ]  # fmt: skip
     if done.exists() and checkpoint.exists():
@@ -369,6 +392,16 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
     commit = git_commit()  # the code that runs this cell (HEAD may move while it runs)
     clouds, data_times = prepare_data(spec, cell.task, work)
     checkpoint, training, train_cmd = train(spec, cell, clouds, work, device)
+    train_s = training.get("seconds")
+    if cell.checkpoint is not None:
+        from lerobot.common.train_utils import get_step_identifier
+
+        step_dir = get_step_identifier(cell.checkpoint, spec.steps)
+        checkpoint = checkpoint.parents[1] / step_dir / "pretrained_model"
+        if not checkpoint.exists():
+            raise FileNotFoundError(f"{cell.name}: its training saved no checkpoint at step {cell.checkpoint}: {checkpoint}")
+        # steps cost the same throughout a run: the wall-clock up to this checkpoint, pro rata
+        train_s = None if train_s is None else train_s * cell.checkpoint / spec.steps
     evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device)
     demo_seeds = kept_demo_seeds(clouds.parent / "demos_rgbd", cell.task)
     eval_seeds = [e["seed"] for e in evaluation["episodes"]]
@@ -381,11 +414,12 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
         "versions": _versions(),
         # train_s: the training's own wall-clock, also when this cell reused it (older trainings
         # recorded none: then None)
-        "wall_clock_s": {**data_times, "train_s": training.get("seconds"), "eval_s": eval_s},
+        # (for an intermediate checkpoint: the training's wall-clock up to it, pro rata by steps)
+        "wall_clock_s": {**data_times, "train_s": train_s, "eval_s": eval_s},
         "train_shared_with_earlier_cell": training["reused"],
         "train_curve": training.get("curve", []),
         "commands": {"train": train_cmd, "eval": eval_cmd},
-        "checkpoint_evaluated": "last",
+        "checkpoint_evaluated": "last" if cell.checkpoint is None else cell.checkpoint,
         "demo_seeds": demo_seeds,
         "held_out": held_out_report(cell.task, demo_seeds, eval_seeds),
         **evaluation,
@@ -403,9 +437,13 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
     spec = GRIDS[cfg.grid]
     if cfg.num_demos is not None and cfg.num_demos < 1:
         raise ValueError(f"--num_demos must be >= 1, got {cfg.num_demos}")
-    overrides = {k: v for k, v in (("steps", cfg.steps), ("num_demos", cfg.num_demos), ("batch_size", cfg.batch_size), ("preset", cfg.preset),
-                                  ("eval_episodes", cfg.eval_episodes),
-                                  ("methods", None if cfg.methods is None else tuple(cfg.methods))) if v is not None}  # fmt: skip
+    overrides = {
+        "steps": cfg.steps, "num_demos": cfg.num_demos, "batch_size": cfg.batch_size, "preset": cfg.preset,
+        "eval_episodes": cfg.eval_episodes,
+        "methods": None if cfg.methods is None else tuple(cfg.methods),
+        "eval_checkpoints": None if cfg.eval_checkpoints is None else tuple(cfg.eval_checkpoints),
+    }  # fmt: skip
+    overrides = {k: v for k, v in overrides.items() if v is not None}
     spec = replace(spec, **overrides)
     results = Path(cfg.results_dir or f"docs/results/{cfg.grid}")
     work = Path(cfg.work_dir or f"outputs/experiments/{cfg.grid}")

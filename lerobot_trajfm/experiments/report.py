@@ -56,24 +56,33 @@ def load_cells(results_dir: Path) -> list[dict]:
     return cells
 
 
-def _key(cell: dict) -> tuple[str, str, int]:
-    return cell["cell"]["task"], cell["cell"]["method"], int(cell["grid"]["steps"])
+def _key(cell: dict) -> tuple[str, str, int, int]:
+    """(task, method, steps trained when evaluated, steps of the run): an intermediate checkpoint
+    (``--eval_checkpoints``) is a row of its own, apart from a run of that length."""
+    run_steps = int(cell["grid"]["steps"])
+    return cell["cell"]["task"], cell["cell"]["method"], int(cell["cell"].get("checkpoint") or run_steps), run_steps
+
+
+def _steps_label(row: dict) -> str:
+    steps, run = row["train_steps"], row["run_steps"]
+    return str(steps) if run == steps else f"{steps} of {run}"
 
 
 def summarise(cells: list[dict]) -> dict:
-    groups: dict[tuple[str, str, int], list[dict]] = defaultdict(list)
+    groups: dict[tuple[str, str, int, int], list[dict]] = defaultdict(list)
     seen: dict[tuple, str] = {}
     for cell in cells:
         ident = (*_key(cell), cell["cell"]["seed"])
         if ident in seen:  # the same training evaluated twice would count its episodes twice
             raise ValueError(
-                f"two results for task={ident[0]} method={ident[1]} steps={ident[2]} seed={ident[3]}: "
+                f"two results for task={ident[0]} method={ident[1]} steps={ident[2]}"
+                f"{'' if ident[2] == ident[3] else f' (of {ident[3]})'} seed={ident[4]}: "
                 f"{seen[ident]} and {cell.get('_path', '?')}; keep one of them out of the report"
             )
         seen[ident] = cell.get("_path", "?")
         groups[_key(cell)].append(cell)
     rows = {}
-    for (task, method, steps), members in sorted(groups.items()):
+    for (task, method, steps, run_steps), members in sorted(groups.items()):
         episodes = [(c["cell"]["seed"], e) for c in members for e in c["episodes"]]
         n = len(episodes)
         k = sum(e["success"] for _, e in episodes)
@@ -87,6 +96,7 @@ def summarise(cells: list[dict]) -> dict:
             "reward_mean": sum(rewards) / n, "reward_ci": [r_low, r_high],
             "distinct_eval_seeds": len({e["seed"] for _, e in episodes}),
             "train_steps": steps,
+            "run_steps": run_steps,  # > train_steps: an intermediate checkpoint of a longer run
             "train_s": [c["wall_clock_s"].get("train_s") for c in members],
             "train_curves": {str(c["cell"]["seed"]): c["train_curve"] for c in members if c.get("train_curve")},
         }  # fmt: skip
@@ -95,9 +105,9 @@ def summarise(cells: list[dict]) -> dict:
             s1_low, s1_high = wilson_interval(s1, n)
             row.update(s1_pct=100 * s1 / n, s1_ci_pct=[100 * s1_low, 100 * s1_high])
         row["_by_episode"] = {(seed, e["seed"]): e for seed, e in episodes}
-        rows[(task, method, steps)] = row
-    for (task, method, steps), row in rows.items():
-        ref = rows.get((task, REFERENCE, steps))
+        rows[(task, method, steps, run_steps)] = row
+    for (task, method, steps, run_steps), row in rows.items():
+        ref = rows.get((task, REFERENCE, steps, run_steps))
         if ref is not None and method != REFERENCE:
             a = {key: float(e["success"]) for key, e in ref["_by_episode"].items()}
             b = {key: float(e["success"]) for key, e in row["_by_episode"].items()}
@@ -121,7 +131,7 @@ def format_markdown(summary: dict) -> str:
         diff = f"{d['mean']:+.0f} [{d['low']:+.0f}, {d['high']:+.0f}] ({d['n_pairs']} pairs)" if d else ""
         minutes = ", ".join("?" if t is None else f"{t / 60:.1f}" for t in r["train_s"])
         lines.append(
-            f"| {r['task']} | {r['method']} | {r['train_steps']} | {minutes} | {len(r['training_seeds'])} | {r['episodes']} | "
+            f"| {r['task']} | {r['method']} | {_steps_label(r)} | {minutes} | {len(r['training_seeds'])} | {r['episodes']} | "
             f"{r['success_pct']:.0f} [{r['success_ci_pct'][0]:.0f}, {r['success_ci_pct'][1]:.0f}] | {s1} | "
             f"{r['reward_mean']:.1f} [{r['reward_ci'][0]:.1f}, {r['reward_ci'][1]:.1f}] | {diff} |"
         )
@@ -163,7 +173,7 @@ def plot_success(summary: dict, path: Path) -> Path:
         x = range(len(mine))
         values = [r["success_pct"] for r in mine]
         ax.bar(x, values, yerr=_wilson_yerr(mine), capsize=3, color="tab:blue")
-        labels = [f"{r['method']} @{r['train_steps']}" if budgets else r["method"] for r in mine]
+        labels = [f"{r['method']} @{_steps_label(r)}" if budgets else r["method"] for r in mine]
         ax.set_xticks(list(x), labels, rotation=45, ha="right", fontsize=8)
         ax.set_ylim(0, 100)
         ax.set_title(task, fontsize=9)
@@ -176,9 +186,25 @@ def _methods_and_colors(rows: list[dict]) -> dict[str, str]:
     return {m: f"C{i % 10}" for i, m in enumerate(methods)}
 
 
+def _step_series(rows: list[dict], method: str) -> list[tuple[str, list[dict], bool]]:
+    """A method's lines: its runs' last checkpoints across budgets, and for each run with
+    intermediate checkpoints those plus its last one (label, rows by steps, is a checkpoint curve)."""
+    mine = [r for r in rows if r["method"] == method]
+    lines = []
+    finals = sorted((r for r in mine if r["run_steps"] == r["train_steps"]), key=lambda r: r["train_steps"])
+    if finals:
+        lines.append((method, finals, False))
+    for run_steps in sorted({r["run_steps"] for r in mine if r["run_steps"] != r["train_steps"]}):
+        curve = sorted((r for r in mine if r["run_steps"] == run_steps), key=lambda r: r["train_steps"])
+        lines.append((f"{method}, checkpoints of one {run_steps}-step run", curve, True))
+    return lines
+
+
 def plot_success_vs_steps(summary: dict, path: Path) -> Path | None:
-    """Success (Wilson 95%) against training steps, one line per method, for the tasks that have
-    cells at more than one budget; None (and no file) when no task has."""
+    """Success (Wilson 95%) against training steps for the tasks that have cells at more than one
+    step count: per method, a solid line through the last checkpoints of runs of each length, and a
+    dashed one through the evaluated checkpoints of one run (``--eval_checkpoints``). None (and no
+    file) when no task has."""
     plt = _pyplot()
 
     rows = summary["rows"]
@@ -188,19 +214,19 @@ def plot_success_vs_steps(summary: dict, path: Path) -> Path | None:
     colors = _methods_and_colors(rows)
     fig, axes = plt.subplots(1, len(tasks), figsize=(max(4.5, 4.5 * len(tasks)), 3.6), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
+        mine = [r for r in rows if r["task"] == task]
         for i, (method, color) in enumerate(colors.items()):
-            mine = sorted((r for r in rows if r["task"] == task and r["method"] == method), key=lambda r: r["train_steps"])
-            if not mine:
-                continue
-            x = [r["train_steps"] * (1 + 0.02 * (i - 1)) for r in mine]  # small offsets: bars stay readable
-            y = [r["success_pct"] for r in mine]
-            ax.errorbar(x, y, yerr=_wilson_yerr(mine), marker="o", capsize=3, color=color, label=method)
+            for label, line, is_curve in _step_series(mine, method):
+                x = [r["train_steps"] * (1 + 0.02 * (i - 1)) for r in line]  # small offsets: bars stay readable
+                y = [r["success_pct"] for r in line]
+                ax.errorbar(x, y, yerr=_wilson_yerr(line), marker="s" if is_curve else "o", capsize=3, color=color,
+                            linestyle="--" if is_curve else "-", label=label)  # fmt: skip
         ax.set_xscale("log")
-        steps = sorted({r["train_steps"] for r in rows if r["task"] == task})
+        steps = sorted({r["train_steps"] for r in mine})
         ax.set_xticks(steps, [str(s) for s in steps])
         ax.set_xticks([], minor=True)  # no log-scale minor labels over the budgets
         ax.set_ylim(-2, 102)
-        ax.set_xlabel("training steps (last checkpoint of a run of that length)")
+        ax.set_xlabel("training steps (solid: last checkpoint of a run that long; dashed: along one run)", fontsize=7)
         ax.set_ylabel("success % (Wilson 95%)")
         ax.set_title(task, fontsize=9)
         ax.legend(fontsize=7)
@@ -213,8 +239,10 @@ def plot_training_loss(summary: dict, path: Path) -> Path | None:
     None (and no file) when no cell carries a curve."""
     plt = _pyplot()
 
-    # a sampler variant (method@solver_steps) shares its method's training: drawn once
-    rows = [r for r in summary["rows"] if r.get("train_curves") and "@" not in r["method"]]
+    # a sampler variant (method@solver_steps) shares its method's training, and an intermediate
+    # checkpoint its run's: each training drawn once
+    rows = [r for r in summary["rows"]
+            if r.get("train_curves") and "@" not in r["method"] and r["run_steps"] == r["train_steps"]]  # fmt: skip
     if not rows:
         return None
     methods = list(_methods_and_colors(rows))
