@@ -262,6 +262,56 @@ def test_same_seed_gives_byte_identical_recorded_demos(checkpoint):
         assert da == db, f"{rel} differs between two recordings of seed 0"
 
 
+def test_vector_env_info_when_only_some_episodes_passed_s1():
+    """lerobot-eval steps a SyncVectorEnv: the first env past S1 (s1_step an int) next to one that
+    is not must not crash gymnasium's info batching (it did, on the first policy that reached S1
+    in the first env of a batch)."""
+    from lerobot_trajfm.envs.fr3_kitchen_rgbd import create_fr3_kitchen_envs
+
+    vec = create_fr3_kitchen_envs("microwave-kettle", 2, {"image_height": 24, "image_width": 32})["microwave-kettle"][0]
+    try:
+        vec.reset(seed=[0, 1])
+        vec.envs[0].unwrapped.sim.s1_step = 3  # as if env 0 had opened the door at step 3
+        _, _, _, _, info = vec.step(np.zeros((2, 7), np.float32))
+    finally:
+        vec.close()
+    assert info["s1_step"].tolist() == [3, -1] and info["s2_step"].tolist() == [-1, -1]
+    assert info["kettle_pose"].shape == (2, 7)
+
+
+def test_deployment_observation_is_the_training_frame(checkpoint):
+    """fr3_kitchen_rgbd at the demo's seed, through LeRobot's env mapping and the checkpoint's saved
+    pre-processor, gives exactly the demo's first training frame: the same 21-d state and the
+    same clouds (depth is stored exactly; the point sampling is seeded per frame). A policy that
+    fails in closed loop therefore fails on what it was trained on, not on a different input."""
+    from lerobot.envs.utils import preprocess_observation
+    from lerobot.policies.factory import make_pre_post_processors
+    from scipy.spatial import cKDTree
+
+    from lerobot_trajfm import TrajFMConfig
+    from lerobot_trajfm.datasets.io import load_local_dataset
+    from lerobot_trajfm.envs.fr3_kitchen_rgbd import FR3KitchenRGBDEnv
+
+    tmp, ckpt = checkpoint
+    frame = load_local_dataset(tmp / "pc")[0]  # demo seed 0, frame 0
+    pre, _ = make_pre_post_processors(TrajFMConfig.from_pretrained(ckpt), pretrained_path=str(ckpt))
+    rgbd_step = next(s for s in pre.steps if type(s).__name__ == "RGBDToPointCloudStep")
+    env = FR3KitchenRGBDEnv("microwave-kettle")
+    try:
+        obs, _ = env.reset(seed=0)
+    finally:
+        env.close()
+    batch = {k: ({c: v[None] for c, v in o.items()} if isinstance(o, dict) else np.asarray(o)[None]) for k, o in obs.items()}
+    live = rgbd_step.observation(preprocess_observation(batch))
+    assert np.array_equal(live["observation.state"][0].numpy(), frame["observation.state"].numpy())
+    for cam in ("agentview", "eye_in_hand"):
+        built, stored = live[f"observation.point_cloud.{cam}"][0].numpy(), frame[f"observation.point_cloud.{cam}"].numpy()
+        assert built.shape == stored.shape == (64, 6), cam
+        dist, _ = cKDTree(stored[:, :3]).query(built[:, :3])
+        assert dist.max() < 1e-5, cam
+        assert np.abs(np.sort(built[:, 3:], 0) - np.sort(stored[:, 3:], 0)).mean() < 0.05, cam  # RGB: video codec
+
+
 def test_lerobot_eval_on_fr3_kitchen_rgbd(checkpoint):
     tmp, ckpt = checkpoint
     run_cli("lerobot-eval", f"--policy.path={ckpt}", "--policy.num_inference_steps=2", "--env.type=fr3_kitchen_rgbd",

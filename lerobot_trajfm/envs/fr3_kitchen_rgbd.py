@@ -9,7 +9,7 @@ Observation (``preprocess_observation`` maps it to LeRobot keys, see the config)
 
 Action: the 7-d ``franka_fr3`` action, clipped to the robot's per-axis limits; a non-finite
 action raises (as the robot does). ``info``: ``is_success`` (overall: S1 then S2, what
-LeRobot's eval counts), ``s1_success`` and the phase steps; the episode terminates at
+LeRobot's eval counts), ``s1_success`` and the phase steps (-1 until reached); the episode terminates at
 overall success and is truncated at the step limit. The reward is the phase progress (0.5
 from S1 on, 1.0 at overall success), so the per-episode ``max_reward`` that ``lerobot-eval``
 writes to ``eval_info.json`` tells which phase each episode reached;
@@ -87,7 +87,7 @@ class FR3KitchenRGBDEnv(Env):
         action = np.clip(action, self.action_space.low, self.action_space.high)
         sim = self.sim
         sim.step(action)
-        info = sim.info()
+        info = _vector_safe(sim.info())
         terminated = bool(sim.success)
         truncated = bool(not terminated and sim.steps >= self._max_episode_steps)
         # reward = phase progress (0.5 once S1 is reached, 1 at overall success), so LeRobot's
@@ -103,6 +103,17 @@ class FR3KitchenRGBDEnv(Env):
         if self.sim is not None:
             self.sim.close()
             self.sim = None
+
+
+def _vector_safe(info: dict) -> dict:
+    """One type per key, whatever the episode's phase: gymnasium's vector envs size a key's array
+    from the first env that reports it, so an int ``s1_step`` from an env past S1 next to a None
+    from one that is not crashed ``lerobot-eval``. A phase not reached yet is step -1."""
+    info = dict(info)
+    for key in ("s1_step", "s2_step"):
+        info[key] = -1 if info[key] is None else int(info[key])
+    info["kettle_pose"] = np.asarray(info["kettle_pose"], dtype=np.float64)
+    return info
 
 
 def create_fr3_kitchen_envs(task: str, n_envs: int, gym_kwargs: dict, use_async_envs: bool = False):
