@@ -12,7 +12,12 @@ import numpy as np
 import pytest
 
 from lerobot_trajfm.experiments import harness, report
-from lerobot_trajfm.experiments.stats import bootstrap_mean_interval, paired_difference, wilson_interval
+from lerobot_trajfm.experiments.stats import (
+    bootstrap_mean_interval,
+    cluster_bootstrap_mean_interval,
+    paired_difference,
+    wilson_interval,
+)
 
 
 def test_wilson_interval_known_values():
@@ -38,6 +43,70 @@ def test_bootstrap_and_paired_difference():
     assert d["n_pairs"] == 3 and d["mean"] == pytest.approx(1 / 3)
     with pytest.raises(ValueError, match="share no"):
         paired_difference({1: 1}, {2: 1})
+
+
+def test_cluster_bootstrap_carries_the_variation_between_training_seeds():
+    # one cluster: exactly the ordinary bootstrap
+    values = [0.0, 1.0, 1.0, 0.0, 1.0]
+    assert cluster_bootstrap_mean_interval([values]) == bootstrap_mean_interval(values)
+    # two seeds that disagree completely (0/50 and 50/50): a resample draws seed A twice with
+    # probability 1/4 (mean 0) and seed B twice with 1/4 (mean 1), so the 95% interval is [0, 1];
+    # pooling the 100 episodes as independent gives about 0.5 +- 0.1 instead
+    a, b = [0.0] * 50, [1.0] * 50
+    assert cluster_bootstrap_mean_interval([a, b]) == (0.0, 1.0)
+    low, high = bootstrap_mean_interval(a + b)
+    assert 0.35 < low < 0.45 and 0.55 < high < 0.65
+    # seeds that agree: about the pooled interval
+    same = [[0.0, 1.0] * 25, [1.0, 0.0] * 25]
+    c_low, c_high = cluster_bootstrap_mean_interval(same)
+    p_low, p_high = bootstrap_mean_interval(same[0] + same[1])
+    assert c_low == pytest.approx(p_low, abs=0.03) and c_high == pytest.approx(p_high, abs=0.03)
+    with pytest.raises(ValueError, match="empty"):
+        cluster_bootstrap_mean_interval([[1.0], []])
+    # paired differences clustered by the key's first element (the training seed)
+    d = paired_difference({(0, 1): 1, (0, 2): 1, (1, 1): 0, (1, 2): 0}, {(0, 1): 0, (0, 2): 0, (1, 1): 0, (1, 2): 0},
+                          cluster=lambda k: k[0])  # fmt: skip
+    assert d["mean"] == 0.5 and d["n_clusters"] == 2 and (d["low"], d["high"]) == (0.0, 1.0)
+    assert "n_clusters" not in paired_difference({1: 1}, {1: 0})
+
+
+def test_report_with_training_seeds_and_phases(tmp_path):
+    """Two training seeds per method: per-seed success and the two-stage interval; a phased task
+    (S1): the paired S1 difference next to the overall one, from hand-computed values."""
+    cells = [
+        _fake_cell("trajfm", 800, [True, True, False, False], seed=0),
+        _fake_cell("trajfm", 800, [True, True, True, True], seed=1),
+        _fake_cell("ddpm", 800, [False, False, False, False], seed=0),
+        _fake_cell("ddpm", 800, [True, False, False, False], seed=1),
+    ]
+    s1 = [[True, True, True, False], [True, True, True, True], [True, False, False, False], [True, True, False, False]]
+    for cell, flags in zip(cells, s1, strict=True):
+        cell["cell"]["task"] = "microwave-kettle"
+        for episode, flag in zip(cell["episodes"], flags, strict=True):
+            episode["s1_success"] = flag
+    for i, cell in enumerate(cells):
+        (tmp_path / f"{i}.json").write_text(json.dumps(cell))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    rows = {r["method"]: r for r in summary["rows"]}
+    assert rows["trajfm"]["success_pct_by_seed"] == {"0": 50.0, "1": 100.0}
+    # seeds at 50% and 100%: the two-stage interval reaches down to 25% (seed 0 drawn twice, then
+    # its 8 episodes resampled), well below the pooled Wilson interval of 6/8, [40.9, 92.9]
+    assert rows["trajfm"]["success_ci_seeds_pct"] == pytest.approx([25.0, 100.0])
+    assert rows["trajfm"]["success_ci_pct"] == pytest.approx([40.93, 92.85], abs=0.01)
+    # trajfm - ddpm, success: seed 0 (1,1,0,0)-(0,0,0,0), seed 1 (1,1,1,1)-(1,0,0,0) -> 5/8 = 62.5
+    # S1: seed 0 (1,1,1,0)-(1,0,0,0) -> 2/4, seed 1 (1,1,1,1)-(1,1,0,0) -> 2/4: 50
+    d, d1 = rows["ddpm"]["trajfm_minus_this_success_pct"], rows["ddpm"]["trajfm_minus_this_s1_pct"]
+    assert d["mean"] == pytest.approx(62.5) and d["n_clusters"] == 2 and d["n_pairs"] == 8
+    assert d1["mean"] == pytest.approx(50.0) and d1["n_clusters"] == 2
+    text = (tmp_path / "report.md").read_text()
+    assert "success % per seed" in text and "trajfm - this, S1 points" in text
+    assert "| 50, 100 [" in text and "+62 [" in text and "(8 pairs, 2 seeds) | +50 [" in text
+    # one seed and no phases: neither extra column
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "a.json").write_text(json.dumps(_fake_cell("trajfm", 800, [True])))
+    report.run(report.ReportConfig(results_dir=tmp_path / "x", plot=False))
+    head = (tmp_path / "x" / "report.md").read_text().splitlines()[0]
+    assert "per seed" not in head and "S1" not in head
 
 
 def test_training_curve_reads_lerobot_train_log_lines():

@@ -8,8 +8,11 @@ cell JSONs that ``lerobot-trajfm-experiment`` writes.
 
 Per task, method and training budget (steps), pooled over training seeds: success rate with its Wilson 95% interval,
 mean episode reward with a bootstrap 95% interval, first-phase (S1) success where the task has
-phases, and the paired difference to ``trajfm`` on the same (training seed, evaluation seed)
-episodes at the same budget. Every cell evaluates its last checkpoint, never the best of several
+phases, and the paired difference to ``trajfm`` (success, and S1 where there are phases) on the same
+(training seed, evaluation seed) episodes at the same budget. With more than one training seed, a
+row also gives each seed's success and a two-stage (seeds, then episodes) bootstrap interval, which
+carries the seed-to-seed variation that the pooled Wilson interval leaves out; the paired
+differences are then bootstrapped the same way. Every cell evaluates its last checkpoint, never the best of several
 evaluations. Writes ``report.md``, ``report.json`` and ``success.png`` into the results directory;
 where a task has cells at more than one budget, also ``success_vs_steps.png``, and where cells
 carry their training's loss curve, ``train_loss.png``.
@@ -24,7 +27,7 @@ from pathlib import Path
 
 import draccus
 
-from .stats import bootstrap_mean_interval, paired_difference, wilson_interval
+from .stats import bootstrap_mean_interval, cluster_bootstrap_mean_interval, paired_difference, wilson_interval
 
 REFERENCE = "trajfm"
 
@@ -100,6 +103,13 @@ def summarise(cells: list[dict]) -> dict:
             "train_s": [c["wall_clock_s"].get("train_s") for c in members],
             "train_curves": {str(c["cell"]["seed"]): c["train_curve"] for c in members if c.get("train_curve")},
         }  # fmt: skip
+        by_seed: dict[int, list[float]] = defaultdict(list)
+        for seed, e in episodes:
+            by_seed[seed].append(float(e["success"]))
+        row["success_pct_by_seed"] = {str(seed): 100 * sum(v) / len(v) for seed, v in sorted(by_seed.items())}
+        if len(by_seed) > 1:
+            c_low, c_high = cluster_bootstrap_mean_interval([by_seed[s] for s in sorted(by_seed)])
+            row["success_ci_seeds_pct"] = [100 * c_low, 100 * c_high]
         if all("s1_success" in e for _, e in episodes):
             s1 = sum(e["s1_success"] for _, e in episodes)
             s1_low, s1_high = wilson_interval(s1, n)
@@ -109,32 +119,53 @@ def summarise(cells: list[dict]) -> dict:
     for (task, method, steps, run_steps), row in rows.items():
         ref = rows.get((task, REFERENCE, steps, run_steps))
         if ref is not None and method != REFERENCE:
-            a = {key: float(e["success"]) for key, e in ref["_by_episode"].items()}
-            b = {key: float(e["success"]) for key, e in row["_by_episode"].items()}
-            if set(a) & set(b):
-                d = paired_difference(a, b)
-                row["trajfm_minus_this_success_pct"] = {k: (100 * v if k != "n_pairs" else v) for k, v in d.items()}
+            outcomes = ["success"] + (["s1_success"] if "s1_pct" in row and "s1_pct" in ref else [])
+            for outcome in outcomes:
+                a = {key: float(e[outcome]) for key, e in ref["_by_episode"].items()}
+                b = {key: float(e[outcome]) for key, e in row["_by_episode"].items()}
+                if set(a) & set(b):  # keys (training seed, evaluation seed): clustered by training seed
+                    d = paired_difference(a, b, cluster=lambda key: key[0])
+                    name = "trajfm_minus_this_success_pct" if outcome == "success" else "trajfm_minus_this_s1_pct"
+                    row[name] = {k: (v if k.startswith("n_") else 100 * v) for k, v in d.items()}
     for row in rows.values():
         del row["_by_episode"]
     return {"rows": list(rows.values())}
 
 
+def _diff(d: dict | None) -> str:
+    if not d:
+        return ""
+    seeds = f", {d['n_clusters']} seeds" if d.get("n_clusters", 1) > 1 else ""
+    return f"{d['mean']:+.0f} [{d['low']:+.0f}, {d['high']:+.0f}] ({d['n_pairs']} pairs{seeds})"
+
+
 def format_markdown(summary: dict) -> str:
-    lines = [
-        "| task | method | train steps | train min | seeds | episodes | success % [95% Wilson] | S1 % [95%] | "
-        "reward [95% bootstrap] | trajfm - this, success points [95%] |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in summary["rows"]:
-        s1 = f"{r['s1_pct']:.0f} [{r['s1_ci_pct'][0]:.0f}, {r['s1_ci_pct'][1]:.0f}]" if "s1_pct" in r else ""
-        d = r.get("trajfm_minus_this_success_pct")
-        diff = f"{d['mean']:+.0f} [{d['low']:+.0f}, {d['high']:+.0f}] ({d['n_pairs']} pairs)" if d else ""
+    """The report's table. The per-seed column appears when some row has several training seeds,
+    the S1 columns when some task has phases."""
+    rows = summary["rows"]
+    seeds = any(len(r["training_seeds"]) > 1 for r in rows)
+    phases = any("s1_pct" in r for r in rows)
+    head = ["task", "method", "train steps", "train min", "seeds", "episodes", "success % [95% Wilson]"]
+    head += ["success % per seed [95% seeds + episodes bootstrap]"] if seeds else []
+    head += ["S1 % [95%]"] if phases else []
+    head += ["reward [95% bootstrap]", "trajfm - this, success points [95%]"]
+    head += ["trajfm - this, S1 points [95%]"] if phases else []
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
         minutes = ", ".join("?" if t is None else f"{t / 60:.1f}" for t in r["train_s"])
-        lines.append(
-            f"| {r['task']} | {r['method']} | {_steps_label(r)} | {minutes} | {len(r['training_seeds'])} | {r['episodes']} | "
-            f"{r['success_pct']:.0f} [{r['success_ci_pct'][0]:.0f}, {r['success_ci_pct'][1]:.0f}] | {s1} | "
-            f"{r['reward_mean']:.1f} [{r['reward_ci'][0]:.1f}, {r['reward_ci'][1]:.1f}] | {diff} |"
-        )
+        cols = [r["task"], r["method"], _steps_label(r), minutes, str(len(r["training_seeds"])), str(r["episodes"]),
+                f"{r['success_pct']:.0f} [{r['success_ci_pct'][0]:.0f}, {r['success_ci_pct'][1]:.0f}]"]  # fmt: skip
+        if seeds:
+            per_seed = ", ".join(f"{v:.0f}" for v in r["success_pct_by_seed"].values())
+            ci = r.get("success_ci_seeds_pct")
+            cols.append(per_seed + (f" [{ci[0]:.0f}, {ci[1]:.0f}]" if ci else ""))
+        if phases:
+            cols.append(f"{r['s1_pct']:.0f} [{r['s1_ci_pct'][0]:.0f}, {r['s1_ci_pct'][1]:.0f}]" if "s1_pct" in r else "")
+        cols += [f"{r['reward_mean']:.1f} [{r['reward_ci'][0]:.1f}, {r['reward_ci'][1]:.1f}]",
+                 _diff(r.get("trajfm_minus_this_success_pct"))]  # fmt: skip
+        if phases:
+            cols.append(_diff(r.get("trajfm_minus_this_s1_pct")))
+        lines.append("| " + " | ".join(cols) + " |")
     return "\n".join(lines)
 
 

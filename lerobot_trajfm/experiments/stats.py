@@ -3,8 +3,12 @@
 - :func:`wilson_interval`: the Wilson score interval of a binomial proportion (success rates);
   unlike the normal approximation it stays inside [0, 1] and is sensible at 0 or n successes.
 - :func:`bootstrap_mean_interval`: a percentile bootstrap interval of a mean (rewards).
+- :func:`cluster_bootstrap_mean_interval`: the same for values that come in clusters (episodes of
+  one training seed): it resamples the clusters, then the values within each, so the interval also
+  carries the variation between training seeds that a pooled interval ignores.
 - :func:`paired_difference`: the mean difference of two methods on the same evaluation episodes
-  (matched by evaluation seed), with a percentile bootstrap interval over the matched pairs.
+  (matched by evaluation seed), with a percentile bootstrap interval over the matched pairs
+  (clustered by training seed when asked).
 """
 
 from __future__ import annotations
@@ -42,14 +46,49 @@ def bootstrap_mean_interval(
     return float(low), float(high)
 
 
+def cluster_bootstrap_mean_interval(
+    clusters: Sequence[Sequence[float]], confidence: float = 0.95, n_resamples: int = 10_000, seed: int = 0
+) -> tuple[float, float]:
+    """Two-stage percentile bootstrap interval of the pooled mean of ``clusters`` (e.g. the
+    episodes of each training seed): each resample draws as many clusters as there are, with
+    replacement, then each drawn cluster's values with replacement, and pools them. With one
+    cluster it is :func:`bootstrap_mean_interval`. With few clusters (2-3 training seeds) it is
+    coarse, and wide where the clusters disagree: what a pooled interval hides."""
+    groups = [np.asarray(c, dtype=np.float64) for c in clusters]
+    if not groups or any(g.size == 0 for g in groups):
+        raise ValueError("cluster_bootstrap_mean_interval needs at least one cluster and no empty cluster")
+    if len(groups) == 1:
+        return bootstrap_mean_interval(groups[0], confidence, n_resamples, seed)
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(groups), size=(n_resamples, len(groups)))
+    means = np.empty(n_resamples)
+    for i, pick in enumerate(picks):
+        drawn = [groups[j][rng.integers(0, groups[j].size, size=groups[j].size)] for j in pick]
+        means[i] = np.concatenate(drawn).mean()
+    alpha = (1 - confidence) / 2
+    low, high = np.quantile(means, [alpha, 1 - alpha])
+    return float(low), float(high)
+
+
 def paired_difference(
-    a: dict, b: dict, confidence: float = 0.95, n_resamples: int = 10_000, seed: int = 0
+    a: dict, b: dict, confidence: float = 0.95, n_resamples: int = 10_000, seed: int = 0, cluster=None
 ) -> dict:
     """Mean of ``a[k] - b[k]`` over the keys both share (evaluation seeds), with a bootstrap
-    interval over those pairs. ``a`` and ``b`` map a key to a number (1/0 for success)."""
+    interval over those pairs. ``a`` and ``b`` map a key to a number (1/0 for success).
+    ``cluster``: a function of the key naming its cluster (e.g. ``lambda k: k[0]`` for keys
+    ``(training seed, evaluation seed)``); pairs of several clusters then get the two-stage
+    :func:`cluster_bootstrap_mean_interval`, and ``n_clusters`` says how many there were."""
     keys = sorted(set(a) & set(b))
     if not keys:
         raise ValueError("paired_difference: the two results share no evaluation episode")
     diff = np.array([float(a[k]) - float(b[k]) for k in keys])
-    low, high = bootstrap_mean_interval(diff, confidence, n_resamples, seed)
-    return {"mean": float(diff.mean()), "low": low, "high": high, "n_pairs": len(keys)}
+    out = {"mean": float(diff.mean()), "n_pairs": len(keys)}
+    if cluster is None:
+        low, high = bootstrap_mean_interval(diff, confidence, n_resamples, seed)
+    else:
+        groups: dict = {}
+        for k, d in zip(keys, diff, strict=True):
+            groups.setdefault(cluster(k), []).append(d)
+        low, high = cluster_bootstrap_mean_interval(list(groups.values()), confidence, n_resamples, seed)
+        out["n_clusters"] = len(groups)
+    return {**out, "low": low, "high": high}
