@@ -84,6 +84,7 @@ def test_report_with_training_seeds_and_phases(tmp_path):
         cell["cell"]["task"] = "microwave-kettle"
         for episode, flag in zip(cell["episodes"], flags, strict=True):
             episode["s1_success"] = flag
+            episode["progress"] = 0.5 * flag + 0.1  # graded progress (FR3 cells since it exists)
     for i, cell in enumerate(cells):
         (tmp_path / f"{i}.json").write_text(json.dumps(cell))
     summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
@@ -98,9 +99,13 @@ def test_report_with_training_seeds_and_phases(tmp_path):
     d, d1 = rows["ddpm"]["trajfm_minus_this_success_pct"], rows["ddpm"]["trajfm_minus_this_s1_pct"]
     assert d["mean"] == pytest.approx(62.5) and d["n_clusters"] == 2 and d["n_pairs"] == 8
     assert d1["mean"] == pytest.approx(50.0) and d1["n_clusters"] == 2
+    # progress: trajfm 0.1 + 0.5 * 7/8, and its paired difference half the S1 one (25 points)
+    assert rows["trajfm"]["progress_mean"] == pytest.approx(0.1 + 0.5 * 7 / 8)
+    assert rows["ddpm"]["trajfm_minus_this_progress_pct"]["mean"] == pytest.approx(25.0)
     text = (tmp_path / "report.md").read_text()
-    assert "success % per seed" in text and "trajfm - this, S1 points" in text
+    assert "success % per seed" in text and "trajfm - this, S1 points" in text and "progress x 100" in text
     assert "| 50, 100 [" in text and "+62 [" in text and "(8 pairs, 2 seeds) | +50 [" in text
+    assert "| 53.8 [" in text and text.count("(8 pairs, 2 seeds)") == 3
     # one seed and no phases: neither extra column
     (tmp_path / "x").mkdir()
     (tmp_path / "x" / "a.json").write_text(json.dumps(_fake_cell("trajfm", 800, [True])))

@@ -71,6 +71,37 @@ def test_expert_solves_both_phases_smoothly(sim, seed):
     assert change[:, :3].max() < MAX_TRANSLATION_CHANGE and change[:, 3:6].max() < MAX_ROTATION_CHANGE, change.max(0)
 
 
+def test_graded_progress_known_states(sim):
+    """progress(): the door's share of the goal angle before S1 (< 0.5), 0.5 at S1 with the kettle
+    where it settled, 0.95 with it at the kettle goal, 1 at overall success; the env's reward."""
+    from lerobot_trajfm.sim.fr3_kitchen import KETTLE_GOAL, MICROWAVE_GOAL
+
+    m, d = sim.model, sim.data
+    door = sim._microwave_joint.qposadr[0]
+    kettle = sim._kettle_joint.qposadr[0]
+    sim.reset(4)
+    assert sim.progress() == pytest.approx(0.5 * sim.params.microwave_angle / MICROWAVE_GOAL, abs=1e-3)
+    assert sim.progress() < 0.1  # the door starts at most 0.15 rad open
+    d.qpos[door] = MICROWAVE_GOAL / 2
+    mujoco.mj_forward(m, d)
+    assert sim.progress() == pytest.approx(0.25)
+    d.qpos[kettle : kettle + 3] = KETTLE_GOAL[:3]  # the kettle counts only after S1
+    mujoco.mj_forward(m, d)
+    assert sim.progress() == pytest.approx(0.25)
+    sim.reset(4)
+    d.qpos[door] = MICROWAVE_GOAL - 0.1
+    d.qvel[:] = 0.0
+    mujoco.mj_forward(m, d)
+    sim.step(np.zeros(7))  # S1 latches on a step
+    assert sim.s1 and not sim.success
+    assert sim.progress() == pytest.approx(0.5, abs=0.01)  # the kettle has barely moved
+    d.qpos[kettle : kettle + 3] = KETTLE_GOAL[:3]
+    mujoco.mj_forward(m, d)
+    assert sim.progress() == pytest.approx(0.95)
+    sim.s2_step = sim.steps  # as if it had stayed placed for the hold time
+    assert sim.success and sim.progress() == 1.0
+
+
 def test_check_plan_measures_what_the_ik_can_follow_and_changes_nothing(sim):
     sim.reset(3)
     start = sim.commanded_pose
@@ -272,10 +303,12 @@ def test_vector_env_info_when_only_some_episodes_passed_s1():
     try:
         vec.reset(seed=[0, 1])
         vec.envs[0].unwrapped.sim.s1_step = 3  # as if env 0 had opened the door at step 3
-        _, _, _, _, info = vec.step(np.zeros((2, 7), np.float32))
+        _, reward, _, _, info = vec.step(np.zeros((2, 7), np.float32))
     finally:
         vec.close()
     assert info["s1_step"].tolist() == [3, -1] and info["s2_step"].tolist() == [-1, -1]
+    # the reward is the graded progress: >= 0.5 from S1 on, the door's share of its goal before
+    assert reward[0] >= 0.5 > reward[1] >= 0.0 and info["progress"].tolist() == pytest.approx(reward.tolist())
     assert info["kettle_pose"].shape == (2, 7)
 
 
@@ -322,6 +355,8 @@ def test_lerobot_eval_on_fr3_kitchen_rgbd(checkpoint):
     info = json.loads((tmp / "eval" / "eval_info.json").read_text())
     phases = info["fr3_kitchen_phases"]
     assert phases["n_episodes"] == 1 and set(phases) >= {"s1_pc", "s2_given_s1_pc", "overall_pc", "per_episode"}
+    max_reward = info["per_task"][0]["metrics"]["max_rewards"][0]
+    assert phases["mean_progress"] == phases["per_episode"][0]["progress"] == pytest.approx(max_reward)
     assert list((tmp / "eval" / "videos").rglob("*.mp4"))
 
 

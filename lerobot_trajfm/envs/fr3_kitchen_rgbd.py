@@ -10,9 +10,11 @@ Observation (``preprocess_observation`` maps it to LeRobot keys, see the config)
 Action: the 7-d ``franka_fr3`` action, clipped to the robot's per-axis limits; a non-finite
 action raises (as the robot does). ``info``: ``is_success`` (overall: S1 then S2, what
 LeRobot's eval counts), ``s1_success`` and the phase steps (-1 until reached); the episode terminates at
-overall success and is truncated at the step limit. The reward is the phase progress (0.5
-from S1 on, 1.0 at overall success), so the per-episode ``max_reward`` that ``lerobot-eval``
-writes to ``eval_info.json`` tells which phase each episode reached;
+overall success and is truncated at the step limit. The reward is the graded task progress
+(:meth:`FR3KitchenSim.progress`: the door's share of its goal angle below 0.5, 0.5 from S1 on
+plus up to 0.45 for bringing the kettle towards its goal, 1.0 at overall success), so the
+per-episode ``max_reward`` that ``lerobot-eval`` writes to ``eval_info.json`` tells which phase
+each episode reached (``>= 0.5``: S1) and how far it got where it succeeded at nothing;
 ``lerobot-trajfm-fr3-kitchen-phases`` (:func:`add_phase_summary`) adds per-episode S1 and
 overall success and the aggregates (S1 %, S2-given-S1 %, overall %) to that file.
 """
@@ -90,9 +92,9 @@ class FR3KitchenRGBDEnv(Env):
         info = _vector_safe(sim.info())
         terminated = bool(sim.success)
         truncated = bool(not terminated and sim.steps >= self._max_episode_steps)
-        # reward = phase progress (0.5 once S1 is reached, 1 at overall success), so LeRobot's
-        # per-episode max_reward in eval_info.json says which phase an episode reached
-        reward = 0.5 * float(sim.s1) + 0.5 * float(sim.success)
+        # reward = graded progress (>= 0.5 once S1 is reached, 1 at overall success), so LeRobot's
+        # per-episode max_reward in eval_info.json says which phase an episode reached, and how far
+        reward = sim.progress()
         return self._observation(), reward, terminated, truncated, info
 
     def render(self):
@@ -134,8 +136,9 @@ def create_fr3_kitchen_envs(task: str, n_envs: int, gym_kwargs: dict, use_async_
 
 def add_phase_summary(eval_info_path) -> dict:
     """Add per-phase results to a ``lerobot-eval`` ``eval_info.json`` of ``fr3_kitchen_rgbd``
-    (atomically) and return them: per episode ``s1_success`` / ``success`` (from max_reward),
-    and ``s1_pc``, ``s2_given_s1_pc``, ``overall_pc``."""
+    (atomically) and return them: per episode ``s1_success`` / ``success`` and ``progress`` (the
+    episode's max_reward: its best graded progress), and ``s1_pc``, ``s2_given_s1_pc``,
+    ``overall_pc``, ``mean_progress``."""
     import json
     import os
     from pathlib import Path
@@ -146,7 +149,8 @@ def add_phase_summary(eval_info_path) -> dict:
     for task in info.get("per_task") or []:
         metrics = task.get("metrics") or {}
         for max_reward, success in zip(metrics.get("max_rewards") or [], metrics.get("successes") or [], strict=True):
-            rows.append({"episode_ix": len(rows), "s1_success": float(max_reward) >= 0.5, "success": bool(success)})
+            rows.append({"episode_ix": len(rows), "s1_success": float(max_reward) >= 0.5, "success": bool(success),
+                         "progress": float(max_reward)})  # fmt: skip
     if not rows:
         raise ValueError(f"{path} has no per-episode results (per_task[].metrics.max_rewards / successes of lerobot-eval)")
     s1 = sum(r["s1_success"] for r in rows)
@@ -156,6 +160,7 @@ def add_phase_summary(eval_info_path) -> dict:
         "s1_pc": 100.0 * s1 / len(rows),
         "s2_given_s1_pc": 100.0 * both / s1 if s1 else 0.0,
         "overall_pc": 100.0 * both / len(rows),
+        "mean_progress": sum(r["progress"] for r in rows) / len(rows),
         "per_episode": rows,
     }
     info["fr3_kitchen_phases"] = summary
@@ -174,4 +179,4 @@ def phases_main() -> None:
     args = parser.parse_args()
     s = add_phase_summary(args.eval_info)
     print(f"fr3_kitchen: S1 {s['s1_pc']:.1f}% | S2 given S1 {s['s2_given_s1_pc']:.1f}% | overall {s['overall_pc']:.1f}% "
-          f"over {s['n_episodes']} episodes")
+          f"| mean progress {s['mean_progress']:.3f} over {s['n_episodes']} episodes")

@@ -351,8 +351,9 @@ def evaluate(spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: s
         for sum_r, max_r, success in zip(m["sum_rewards"], m["max_rewards"], m["successes"], strict=True):
             row = {"seed": spec.eval_seed + len(episodes), "sum_reward": float(sum_r),
                    "max_reward": float(max_r), "success": bool(success)}  # fmt: skip
-            if fr3:  # the env's reward is phase progress: 0.5 once S1 is reached
+            if fr3:  # the env's reward is graded progress: >= 0.5 once S1 is reached, 1 at success
                 row["s1_success"] = float(max_r) >= 0.5
+                row["progress"] = float(max_r)  # the episode's best (cells before this field: phase steps only)
             episodes.append(row)
     return {"episodes": episodes, "overall": info["overall"]}, seconds, cmd
 

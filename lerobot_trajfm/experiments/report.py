@@ -8,7 +8,8 @@ cell JSONs that ``lerobot-trajfm-experiment`` writes.
 
 Per task, method and training budget (steps), pooled over training seeds: success rate with its Wilson 95% interval,
 mean episode reward with a bootstrap 95% interval, first-phase (S1) success where the task has
-phases, and the paired difference to ``trajfm`` (success, and S1 where there are phases) on the same
+phases (and graded progress where the cells carry it), and the paired difference to ``trajfm``
+(success, and S1 and progress where there are) on the same
 (training seed, evaluation seed) episodes at the same budget. With more than one training seed, a
 row also gives each seed's success and a two-stage (seeds, then episodes) bootstrap interval, which
 carries the seed-to-seed variation that the pooled Wilson interval leaves out; the paired
@@ -114,18 +115,24 @@ def summarise(cells: list[dict]) -> dict:
             s1 = sum(e["s1_success"] for _, e in episodes)
             s1_low, s1_high = wilson_interval(s1, n)
             row.update(s1_pct=100 * s1 / n, s1_ci_pct=[100 * s1_low, 100 * s1_high])
+        if all("progress" in e for _, e in episodes):  # FR3 cells since the env's graded reward
+            progress = [e["progress"] for _, e in episodes]
+            row.update(progress_mean=sum(progress) / n, progress_ci=list(bootstrap_mean_interval(progress)))
         row["_by_episode"] = {(seed, e["seed"]): e for seed, e in episodes}
         rows[(task, method, steps, run_steps)] = row
     for (task, method, steps, run_steps), row in rows.items():
         ref = rows.get((task, REFERENCE, steps, run_steps))
         if ref is not None and method != REFERENCE:
-            outcomes = ["success"] + (["s1_success"] if "s1_pct" in row and "s1_pct" in ref else [])
-            for outcome in outcomes:
+            outcomes = {"success": "trajfm_minus_this_success_pct"}
+            if "s1_pct" in row and "s1_pct" in ref:
+                outcomes["s1_success"] = "trajfm_minus_this_s1_pct"
+            if "progress_mean" in row and "progress_mean" in ref:
+                outcomes["progress"] = "trajfm_minus_this_progress_pct"  # in points of progress, x 100
+            for outcome, name in outcomes.items():
                 a = {key: float(e[outcome]) for key, e in ref["_by_episode"].items()}
                 b = {key: float(e[outcome]) for key, e in row["_by_episode"].items()}
                 if set(a) & set(b):  # keys (training seed, evaluation seed): clustered by training seed
                     d = paired_difference(a, b, cluster=lambda key: key[0])
-                    name = "trajfm_minus_this_success_pct" if outcome == "success" else "trajfm_minus_this_s1_pct"
                     row[name] = {k: (v if k.startswith("n_") else 100 * v) for k, v in d.items()}
     for row in rows.values():
         del row["_by_episode"]
@@ -141,15 +148,19 @@ def _diff(d: dict | None) -> str:
 
 def format_markdown(summary: dict) -> str:
     """The report's table. The per-seed column appears when some row has several training seeds,
-    the S1 columns when some task has phases."""
+    the S1 columns when some task has phases, the progress columns when some row has graded
+    progress (FR3: the episode's best, 0-1; shown x 100)."""
     rows = summary["rows"]
     seeds = any(len(r["training_seeds"]) > 1 for r in rows)
     phases = any("s1_pct" in r for r in rows)
+    graded = any("progress_mean" in r for r in rows)
     head = ["task", "method", "train steps", "train min", "seeds", "episodes", "success % [95% Wilson]"]
     head += ["success % per seed [95% seeds + episodes bootstrap]"] if seeds else []
     head += ["S1 % [95%]"] if phases else []
+    head += ["progress x 100 [95% bootstrap]"] if graded else []
     head += ["reward [95% bootstrap]", "trajfm - this, success points [95%]"]
     head += ["trajfm - this, S1 points [95%]"] if phases else []
+    head += ["trajfm - this, progress points [95%]"] if graded else []
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         minutes = ", ".join("?" if t is None else f"{t / 60:.1f}" for t in r["train_s"])
@@ -161,10 +172,15 @@ def format_markdown(summary: dict) -> str:
             cols.append(per_seed + (f" [{ci[0]:.0f}, {ci[1]:.0f}]" if ci else ""))
         if phases:
             cols.append(f"{r['s1_pct']:.0f} [{r['s1_ci_pct'][0]:.0f}, {r['s1_ci_pct'][1]:.0f}]" if "s1_pct" in r else "")
+        if graded:
+            pm, pci = r.get("progress_mean"), r.get("progress_ci")
+            cols.append(f"{100 * pm:.1f} [{100 * pci[0]:.1f}, {100 * pci[1]:.1f}]" if pm is not None else "")
         cols += [f"{r['reward_mean']:.1f} [{r['reward_ci'][0]:.1f}, {r['reward_ci'][1]:.1f}]",
                  _diff(r.get("trajfm_minus_this_success_pct"))]  # fmt: skip
         if phases:
             cols.append(_diff(r.get("trajfm_minus_this_s1_pct")))
+        if graded:
+            cols.append(_diff(r.get("trajfm_minus_this_progress_pct")))
         lines.append("| " + " | ".join(cols) + " |")
     return "\n".join(lines)
 

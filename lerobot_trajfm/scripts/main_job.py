@@ -239,7 +239,8 @@ def run(cfg: MainJobConfig) -> dict:
     summary = {
         "task": cfg.task,
         "success_rate_pct": overall["pc_success"],
-        **({"s1_success_pct": phases["s1_pc"], "s2_given_s1_pct": phases["s2_given_s1_pc"]} if phases else {}),
+        **({"s1_success_pct": phases["s1_pc"], "s2_given_s1_pct": phases["s2_given_s1_pc"],
+            "mean_progress": phases["mean_progress"]} if phases else {}),  # fmt: skip
         "avg_sum_reward": overall["avg_sum_reward"],
         "avg_max_reward": overall.get("avg_max_reward"),
         "n_episodes": overall["n_episodes"],
@@ -266,7 +267,7 @@ def run(cfg: MainJobConfig) -> dict:
                 f"states equal a demo's; closest {min_dist:.4f} away in "
                 + ("(kettle x, y, yaw, microwave shift, door angle))" if fr3 else "the task's randomised positions, m)"),
                 *([f"phases            S1 {phases['s1_pc']:.1f}%, S2 given S1 {phases['s2_given_s1_pc']:.1f}%, "
-                   f"overall {phases['overall_pc']:.1f}%"] if phases else []),
+                   f"overall {phases['overall_pc']:.1f}%, mean progress {phases['mean_progress']:.3f}"] if phases else []),
                 f"mean reward       {overall['avg_sum_reward']:.1f} (sum per episode), max {overall.get('avg_max_reward', float('nan')):.2f}",
                 "time              " + ", ".join(f"{k.removesuffix('_s')} {v / 60:.1f} min" for k, v in times.items()),
                 f"checkpoint        {checkpoint}",

@@ -205,6 +205,7 @@ class FR3KitchenSim:
         self.steps = 0
         self.s1_step = self.s2_step = None
         self._placed_for = 0
+        self._kettle_start = self.kettle_pose()[:3].copy()  # where the kettle settled: progress 0 of S2
 
     def step(self, action: np.ndarray) -> None:
         """One 20 Hz control step with a 7-d action (already validated and limited)."""
@@ -304,6 +305,20 @@ class FR3KitchenSim:
         s2 = bool(kitchen and on_burner and upright and not self.kettle_touched_by_robot())
         return {"s1": bool(s1), "s2": s2}
 
+    def progress(self) -> float:
+        """Graded task progress in [0, 1], for budgets where no episode succeeds: before S1 the
+        door's share of its goal angle, ``0.5 * clip(angle / MICROWAVE_GOAL, 0, 1)`` (< 0.5 until
+        S1); from S1 on ``0.5 + 0.45 * clip(1 - d / d0, 0, 1)`` with ``d`` the kettle's distance to
+        Franka Kitchen's kettle goal now and ``d0`` at reset (the kettle counts only after S1, as S2
+        does); 1.0 at overall success. So ``>= 0.5`` iff S1 was reached, ``1`` iff the task was."""
+        if self.success:
+            return 1.0
+        if not self.s1:
+            return 0.5 * float(np.clip(self.microwave_angle() / MICROWAVE_GOAL, 0.0, 1.0))
+        d0 = float(np.linalg.norm(self._kettle_start - KETTLE_GOAL[:3]))
+        d = float(np.linalg.norm(self.kettle_pose()[:3] - KETTLE_GOAL[:3]))
+        return 0.5 + 0.45 * float(np.clip(1.0 - d / max(d0, 1e-6), 0.0, 1.0))
+
     def info(self) -> dict:
         return {
             "s1_success": self.s1,
@@ -312,6 +327,7 @@ class FR3KitchenSim:
             "s2_step": self.s2_step,
             "microwave_angle": self.microwave_angle(),
             "kettle_pose": self.kettle_pose().tolist(),
+            "progress": self.progress(),
         }
 
     # ----- robot state -----
