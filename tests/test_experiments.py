@@ -153,6 +153,9 @@ def test_num_demos_override_gets_its_own_data_and_trainings():
     assert harness._train_key(replace(spec, steps=spec.steps), cell) == harness._train_key(spec, cell)
     with pytest.raises(ValueError, match="--num_demos"):
         harness.run(harness.ExperimentConfig(grid="fr3_long_horizon_cpu", num_demos=0, dry_run=True))
+    for name in ("steps", "eval_episodes", "batch_size"):
+        with pytest.raises(ValueError, match=f"--{name} must be >= 1"):
+            harness.run(harness.ExperimentConfig(grid="smoke", dry_run=True, **{name: 0}))
 
 
 def test_eval_checkpoints_add_cells_and_save_what_they_evaluate():

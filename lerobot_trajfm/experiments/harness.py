@@ -178,12 +178,21 @@ class ExperimentConfig:
     dry_run: bool = False  # list the cells and whether they are finished, run nothing
 
 
-def grid_cells(spec: GridSpec) -> list[Cell]:
+def check_spec(spec: GridSpec) -> None:
+    """Every budget and name of a grid (with its command-line overrides), checked before anything
+    runs, with the flag to fix in the error."""
     for method in (*spec.methods, *spec.ablations):
-        method_flags(method)  # a clear error for an unknown name, before anything runs
+        method_flags(method)  # a clear error for an unknown name
+    for name in ("num_demos", "steps", "batch_size", "eval_episodes", "num_points"):
+        if getattr(spec, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(spec, name)}")
     bad = [c for c in spec.eval_checkpoints if not 0 < c < spec.steps]
     if bad:
-        raise ValueError(f"eval_checkpoints {bad}: each must lie strictly between 0 and the {spec.steps} training steps")
+        raise ValueError(f"--eval_checkpoints {bad}: each must lie strictly between 0 and the {spec.steps} training steps")
+
+
+def grid_cells(spec: GridSpec) -> list[Cell]:
+    check_spec(spec)
     cells = [Cell(t, m, s, spec.eval_episodes, c) for t in spec.tasks for m in spec.methods for s in spec.seeds
              for c in (*sorted(set(spec.eval_checkpoints)), None)]  # fmt: skip
     cells += [Cell(t, m, spec.seeds[0], spec.ablation_eval_episodes) for t in spec.tasks for m in spec.ablations]
@@ -436,8 +445,6 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
     if cfg.grid not in GRIDS:
         raise ValueError(f"unknown --grid={cfg.grid!r}; choose one of {sorted(GRIDS)}")
     spec = GRIDS[cfg.grid]
-    if cfg.num_demos is not None and cfg.num_demos < 1:
-        raise ValueError(f"--num_demos must be >= 1, got {cfg.num_demos}")
     overrides = {
         "steps": cfg.steps, "num_demos": cfg.num_demos, "batch_size": cfg.batch_size, "preset": cfg.preset,
         "eval_episodes": cfg.eval_episodes,
