@@ -87,8 +87,12 @@ def test_report_with_training_seeds_and_phases(tmp_path):
             episode["progress"] = 0.5 * flag + 0.1  # graded progress (FR3 cells since it exists)
     for i, cell in enumerate(cells):
         (tmp_path / f"{i}.json").write_text(json.dumps(cell))
-    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path))
     rows = {r["method"]: r for r in summary["rows"]}
+    # a phased task gets an S1 panel next to overall success (which may be 0 for everyone)
+    assert report._panels(summary["rows"], ["microwave-kettle"]) == [("microwave-kettle", "success"),
+                                                                     ("microwave-kettle", "s1")]  # fmt: skip
+    assert (tmp_path / "success.png").stat().st_size > 1000
     assert rows["trajfm"]["success_pct_by_seed"] == {"0": 50.0, "1": 100.0}
     # seeds at 50% and 100%: the two-stage interval reaches down to 25% (seed 0 drawn twice, then
     # its 8 episodes resampled), well below the pooled Wilson interval of 6/8, [40.9, 92.9]

@@ -203,28 +203,44 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _wilson_yerr(rows: list[dict]) -> list[list[float]]:
-    """matplotlib's asymmetric error bars (below, above) of each row's success Wilson interval."""
-    return [[r["success_pct"] - r["success_ci_pct"][0] for r in rows], [r["success_ci_pct"][1] - r["success_pct"] for r in rows]]
+def _wilson_yerr(rows: list[dict], key: str = "success") -> list[list[float]]:
+    """matplotlib's asymmetric error bars (below, above) of each row's Wilson interval of
+    ``key`` (``success`` or ``s1``)."""
+    pct, ci = f"{key}_pct", f"{key}_ci_pct"
+    return [[r[pct] - r[ci][0] for r in rows], [r[ci][1] - r[pct] for r in rows]]
+
+
+def _panels(rows: list[dict], tasks: list[str]) -> list[tuple[str, str]]:
+    """(task, outcome) panels: overall success for every task, and S1 next to it for a task with
+    phases (where overall success alone may be 0 for every method)."""
+    panels = []
+    for task in tasks:
+        panels.append((task, "success"))
+        if all("s1_pct" in r for r in rows if r["task"] == task):
+            panels.append((task, "s1"))
+    return panels
+
+
+_OUTCOME_LABEL = {"success": "success", "s1": "S1 (first phase)"}
 
 
 def plot_success(summary: dict, path: Path) -> Path:
     plt = _pyplot()
 
     rows = summary["rows"]
-    tasks = sorted({r["task"] for r in rows})
-    fig, axes = plt.subplots(1, len(tasks), figsize=(max(4, 3.5 * len(tasks)), 3.5), squeeze=False)
-    for ax, task in zip(axes[0], tasks, strict=True):
+    panels = _panels(rows, sorted({r["task"] for r in rows}))
+    fig, axes = plt.subplots(1, len(panels), figsize=(max(4, 3.5 * len(panels)), 3.5), squeeze=False)
+    for ax, (task, outcome) in zip(axes[0], panels, strict=True):
         mine = [r for r in rows if r["task"] == task]
-        budgets = len({r["train_steps"] for r in mine}) > 1
+        budgets = len({(r["train_steps"], r["run_steps"]) for r in mine}) > 1
         x = range(len(mine))
-        values = [r["success_pct"] for r in mine]
-        ax.bar(x, values, yerr=_wilson_yerr(mine), capsize=3, color="tab:blue")
+        values = [r[f"{outcome}_pct"] for r in mine]
+        ax.bar(x, values, yerr=_wilson_yerr(mine, outcome), capsize=3, color="tab:blue" if outcome == "success" else "tab:green")
         labels = [f"{r['method']} @{_steps_label(r)}" if budgets else r["method"] for r in mine]
         ax.set_xticks(list(x), labels, rotation=45, ha="right", fontsize=8)
         ax.set_ylim(0, 100)
-        ax.set_title(task, fontsize=9)
-        ax.set_ylabel("success % (Wilson 95%)")
+        ax.set_title(task if outcome == "success" else f"{task}: {_OUTCOME_LABEL[outcome]}", fontsize=9)
+        ax.set_ylabel(f"{'S1' if outcome == 's1' else 'success'} % (Wilson 95%)")
     return _save(fig, path)
 
 
@@ -249,33 +265,34 @@ def _step_series(rows: list[dict], method: str) -> list[tuple[str, list[dict], b
 
 def plot_success_vs_steps(summary: dict, path: Path) -> Path | None:
     """Success (Wilson 95%) against training steps for the tasks that have cells at more than one
-    step count: per method, a solid line through the last checkpoints of runs of each length, and a
-    dashed one through the evaluated checkpoints of one run (``--eval_checkpoints``). None (and no
-    file) when no task has."""
+    step count (and S1 in a panel of its own where the task has phases): per method, a solid line
+    through the last checkpoints of runs of each length, and a dashed one through the evaluated
+    checkpoints of one run (``--eval_checkpoints``). None (and no file) when no task has."""
     plt = _pyplot()
 
     rows = summary["rows"]
     tasks = sorted(t for t in {r["task"] for r in rows} if len({r["train_steps"] for r in rows if r["task"] == t}) > 1)
     if not tasks:
         return None
+    panels = _panels(rows, tasks)
     colors = _methods_and_colors(rows)
-    fig, axes = plt.subplots(1, len(tasks), figsize=(max(4.5, 4.5 * len(tasks)), 3.6), squeeze=False)
-    for ax, task in zip(axes[0], tasks, strict=True):
+    fig, axes = plt.subplots(1, len(panels), figsize=(max(4.5, 4.5 * len(panels)), 3.6), squeeze=False)
+    for ax, (task, outcome) in zip(axes[0], panels, strict=True):
         mine = [r for r in rows if r["task"] == task]
         for i, (method, color) in enumerate(colors.items()):
             for label, line, is_curve in _step_series(mine, method):
                 x = [r["train_steps"] * (1 + 0.02 * (i - 1)) for r in line]  # small offsets: bars stay readable
-                y = [r["success_pct"] for r in line]
-                ax.errorbar(x, y, yerr=_wilson_yerr(line), marker="s" if is_curve else "o", capsize=3, color=color,
-                            linestyle="--" if is_curve else "-", label=label)  # fmt: skip
+                y = [r[f"{outcome}_pct"] for r in line]
+                ax.errorbar(x, y, yerr=_wilson_yerr(line, outcome), marker="s" if is_curve else "o", capsize=3,
+                            color=color, linestyle="--" if is_curve else "-", label=label)  # fmt: skip
         ax.set_xscale("log")
         steps = sorted({r["train_steps"] for r in mine})
         ax.set_xticks(steps, [str(s) for s in steps])
         ax.set_xticks([], minor=True)  # no log-scale minor labels over the budgets
         ax.set_ylim(-2, 102)
-        ax.set_xlabel("training steps (solid: last checkpoint of a run that long; dashed: along one run)", fontsize=7)
-        ax.set_ylabel("success % (Wilson 95%)")
-        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("training steps (solid: runs of that length; dashed: along one run)", fontsize=7)
+        ax.set_ylabel(f"{'S1' if outcome == 's1' else 'success'} % (Wilson 95%)")
+        ax.set_title(task if outcome == "success" else f"{task}: {_OUTCOME_LABEL[outcome]}", fontsize=9)
         ax.legend(fontsize=7)
     return _save(fig, path)
 
