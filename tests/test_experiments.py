@@ -204,8 +204,10 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     cfg = harness.ExperimentConfig(grid="smoke", results_dir=results, work_dir=work)
     status = harness.run(cfg)
     assert set(status.values()) == {"ran"} and len(status) == 2
+    prints = set()
     for name in status:
         cell = json.loads((results / f"{name}.json").read_text())
+        prints.add(tuple(sorted(cell["data_fingerprint"].items())))
         assert len(cell["episodes"]) == 2 and [e["seed"] for e in cell["episodes"]] == [100000, 100001]
         assert cell["checkpoint_evaluated"] == "last" and cell["wall_clock_s"]["eval_s"] > 0
         assert cell["versions"]["lerobot"] and cell["machine"]["cpus"]
@@ -214,6 +216,15 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
         assert cell["demo_seeds"] == [0, 1] and held["min_distance_to_a_demo"] > 0
         curve = cell["train_curve"]  # 4 steps logged every step
         assert [r["step"] for r in curve] == [1, 2, 3, 4] and all(r["loss"] > 0 for r in curve)
+    # both cells trained on the same demos: one fingerprint, of both tables; it changes with the data
+    assert len(prints) == 1 and dict(next(iter(prints))).keys() == {"demos_rgbd", "demos_pointclouds"}
+    data = next((work / "data").iterdir())  # the one task's demos
+    before = harness.data_fingerprint(data)
+    table = next((data / "demos_pointclouds" / "data").rglob("*.parquet"))
+    saved = table.read_bytes()
+    table.write_bytes(saved + b"x")
+    assert harness.data_fingerprint(data)["demos_pointclouds"] != before["demos_pointclouds"]
+    table.write_bytes(saved)
     # an interrupted cell (no JSON) is redone, a finished one is skipped; the redone cell reuses the
     # finished training and still reports that training's own wall-clock and curve
     first = json.loads((results / f"{next(iter(status))}.json").read_text())

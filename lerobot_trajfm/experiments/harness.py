@@ -393,6 +393,20 @@ def _versions() -> dict:
     return out
 
 
+def data_fingerprint(data: Path) -> dict[str, str]:
+    """sha256 of the frame tables (``data/**/*.parquet``: states, actions, depth, clouds) of the
+    demos and of their clouds, so that cells run on other machines or days can be checked to have
+    trained on the same demos (the recorders are seeded; videos are left out, as encoders may differ)."""
+    out = {}
+    for name in ("demos_rgbd", "demos_pointclouds"):
+        digest = hashlib.sha256()
+        for path in sorted((data / name / "data").rglob("*.parquet")):
+            digest.update(path.relative_to(data / name).as_posix().encode())
+            digest.update(path.read_bytes())
+        out[name] = digest.hexdigest()[:16]
+    return out
+
+
 def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str) -> dict:
     from ..scripts.benchmark import machine
 
@@ -431,6 +445,7 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
         "commands": {"train": train_cmd, "eval": eval_cmd},
         "checkpoint_evaluated": "last" if cell.checkpoint is None else cell.checkpoint,
         "demo_seeds": demo_seeds,
+        "data_fingerprint": data_fingerprint(clouds.parent),
         "held_out": held_out_report(cell.task, demo_seeds, eval_seeds),
         **evaluation,
     }
