@@ -16,7 +16,7 @@ plus up to 0.45 for bringing the kettle towards its goal, 1.0 at overall success
 per-episode ``max_reward`` that ``lerobot-eval`` writes to ``eval_info.json`` tells which phase
 each episode reached (``>= 0.5``: S1) and how far it got where it succeeded at nothing;
 ``lerobot-trajfm-fr3-kitchen-phases`` (:func:`add_phase_summary`) adds per-episode S1 and
-overall success and the aggregates (S1 %, S2-given-S1 %, overall %) to that file.
+overall success, progress and the aggregates (S1 %, S2-given-S1 %, overall %, mean progress) to that file.
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ class FR3KitchenRGBDEnv(Env):
         truncated = bool(not terminated and sim.steps >= self._max_episode_steps)
         # reward = graded progress (>= 0.5 once S1 is reached, 1 at overall success), so LeRobot's
         # per-episode max_reward in eval_info.json says which phase an episode reached, and how far
-        reward = sim.progress()
+        reward = float(info["progress"])  # sim.info() computed it: not twice per step
         return self._observation(), reward, terminated, truncated, info
 
     def render(self):
