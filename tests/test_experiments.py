@@ -16,6 +16,7 @@ from lerobot_trajfm.experiments.stats import (
     bootstrap_mean_interval,
     cluster_bootstrap_mean_interval,
     paired_difference,
+    paired_ratio_of_means,
     wilson_interval,
 )
 
@@ -70,6 +71,21 @@ def test_cluster_bootstrap_carries_the_variation_between_training_seeds():
     assert "n_clusters" not in paired_difference({1: 1}, {1: 0})
 
 
+def test_paired_ratio_of_means_known_values():
+    # two pairs (2, 1) and (4, 1): ratio 6 / 2 = 3; a resample draws pair 1 twice (ratio 2), pair 2
+    # twice (4) or one of each (3), each pure draw with probability 1/4 > 2.5%: interval [2, 4]
+    r = paired_ratio_of_means({1: 2.0, 2: 4.0, 7: 9.0}, {1: 1.0, 2: 1.0})
+    assert r["ratio"] == 3.0 and r["n_pairs"] == 2 and (r["low"], r["high"]) == (2.0, 4.0)
+    # clustered by training seed: seed 0 at ratio 1, seed 1 at ratio 3 -> 2, interval [1, 3]
+    a = {(0, 1): 1.0, (0, 2): 1.0, (1, 1): 3.0, (1, 2): 3.0}
+    b = dict.fromkeys(a, 1.0)
+    r = paired_ratio_of_means(a, b, cluster=lambda k: k[0])
+    assert r["ratio"] == 2.0 and r["n_clusters"] == 2 and (r["low"], r["high"]) == (1.0, 3.0)
+    assert paired_ratio_of_means({1: 1.0}, {1: 0.0}) is None  # no ratio against a zero reward
+    with pytest.raises(ValueError, match="share no"):
+        paired_ratio_of_means({1: 1.0}, {2: 1.0})
+
+
 def test_report_with_training_seeds_and_phases(tmp_path):
     """Two training seeds per method: per-seed success and the two-stage interval; a phased task
     (S1): the paired S1 difference next to the overall one, from hand-computed values."""
@@ -109,7 +125,13 @@ def test_report_with_training_seeds_and_phases(tmp_path):
     text = (tmp_path / "report.md").read_text()
     assert "success % per seed" in text and "trajfm - this, S1 points" in text and "progress x 100" in text
     assert "| 50, 100 [" in text and "+62 [" in text and "(8 pairs, 2 seeds) | +50 [" in text
-    assert "| 53.8 [" in text and text.count("(8 pairs, 2 seeds)") == 3
+    assert "| 53.8 [" in text and text.count("(8 pairs, 2 seeds)") == 3 + 3  # main table and the pairs table
+    # reward = success here: trajfm 6 of 8, ddpm 1 of 8 -> ratio 6
+    assert rows["ddpm"]["trajfm_over_this_reward_ratio"]["ratio"] == pytest.approx(6.0)
+    (pair,) = summary["pairs"]
+    assert (pair["a"], pair["b"], pair["minus_this_success_pct"]["mean"]) == ("trajfm", "ddpm", pytest.approx(62.5))
+    assert "## Every pair of methods" in text and "| microwave-kettle | 800 | trajfm | ddpm | +62 [" in text
+    assert "| 6.00 [" in text
     # one seed and no phases: neither extra column
     (tmp_path / "x").mkdir()
     (tmp_path / "x" / "a.json").write_text(json.dumps(_fake_cell("trajfm", 800, [True])))

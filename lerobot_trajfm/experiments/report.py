@@ -9,8 +9,10 @@ cell JSONs that ``lerobot-trajfm-experiment`` writes.
 Per task, method and training budget (steps), pooled over training seeds: success rate with its Wilson 95% interval,
 mean episode reward with a bootstrap 95% interval, first-phase (S1) success where the task has
 phases (and graded progress where the cells carry it), and the paired difference to ``trajfm``
-(success, and S1 and progress where there are) on the same
-(training seed, evaluation seed) episodes at the same budget. With more than one training seed, a
+(success, and S1 and progress where there are) and the ratio of mean rewards ``trajfm / this``
+(the comparison that survives MetaWorld v3's reward scale being not the paper's) on the same
+(training seed, evaluation seed) episodes at the same budget; below it, the same for every pair
+of methods. With more than one training seed, a
 row also gives each seed's success and a two-stage (seeds, then episodes) bootstrap interval, which
 carries the seed-to-seed variation that the pooled Wilson interval leaves out; the paired
 differences are then bootstrapped the same way. Every cell evaluates its last checkpoint, never the best of several
@@ -28,7 +30,13 @@ from pathlib import Path
 
 import draccus
 
-from .stats import bootstrap_mean_interval, cluster_bootstrap_mean_interval, paired_difference, wilson_interval
+from .stats import (
+    bootstrap_mean_interval,
+    cluster_bootstrap_mean_interval,
+    paired_difference,
+    paired_ratio_of_means,
+    wilson_interval,
+)
 
 REFERENCE = "trajfm"
 
@@ -123,20 +131,55 @@ def summarise(cells: list[dict]) -> dict:
     for (task, method, steps, run_steps), row in rows.items():
         ref = rows.get((task, REFERENCE, steps, run_steps))
         if ref is not None and method != REFERENCE:
-            outcomes = {"success": "trajfm_minus_this_success_pct"}
-            if "s1_pct" in row and "s1_pct" in ref:
-                outcomes["s1_success"] = "trajfm_minus_this_s1_pct"
-            if "progress_mean" in row and "progress_mean" in ref:
-                outcomes["progress"] = "trajfm_minus_this_progress_pct"  # in points of progress, x 100
-            for outcome, name in outcomes.items():
-                a = {key: float(e[outcome]) for key, e in ref["_by_episode"].items()}
-                b = {key: float(e[outcome]) for key, e in row["_by_episode"].items()}
-                if set(a) & set(b):  # keys (training seed, evaluation seed): clustered by training seed
-                    d = paired_difference(a, b, cluster=lambda key: key[0])
-                    row[name] = {k: (v if k.startswith("n_") else 100 * v) for k, v in d.items()}
+            for name, value in _compare(ref, row).items():
+                row[f"trajfm_{name}"] = value
+    pairs = []
+    for (task, steps, run_steps), members in _by_budget(rows).items():
+        for i, a in enumerate(members):
+            for b in members[i + 1:]:
+                compared = _compare(a, b)
+                if compared:
+                    pairs.append({"task": task, "train_steps": steps, "run_steps": run_steps,
+                                  "a": a["method"], "b": b["method"], **compared})  # fmt: skip
     for row in rows.values():
         del row["_by_episode"]
-    return {"rows": list(rows.values())}
+    return {"rows": list(rows.values()), "pairs": pairs}
+
+
+def _by_budget(rows: dict) -> dict[tuple[str, int, int], list[dict]]:
+    """The rows of each (task, steps, run steps), ``trajfm`` first, then by method name."""
+    out: dict[tuple[str, int, int], list[dict]] = defaultdict(list)
+    for (task, method, steps, run_steps), row in sorted(rows.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][3],
+                                                                                    kv[0][1] != REFERENCE, kv[0][1])):  # fmt: skip
+        out[(task, steps, run_steps)].append(row)
+    return out
+
+
+def _compare(a: dict, b: dict) -> dict:
+    """``a`` against ``b`` on the (training seed, evaluation seed) episodes both have, clustered
+    by training seed: success difference (and S1, progress where both have them) in points, and
+    the ratio of mean rewards (``a / b``; the comparison item 4 of the protocol asks for, since
+    MetaWorld v3's reward scale is not the paper's v2 one). Empty if they share no episode."""
+    shared = set(a["_by_episode"]) & set(b["_by_episode"])
+    if not shared:
+        return {}
+    outcomes = {"success": "minus_this_success_pct"}
+    if "s1_pct" in a and "s1_pct" in b:
+        outcomes["s1_success"] = "minus_this_s1_pct"
+    if "progress_mean" in a and "progress_mean" in b:
+        outcomes["progress"] = "minus_this_progress_pct"  # in points of progress, x 100
+    out = {}
+    for outcome, name in outcomes.items():
+        x = {key: float(e[outcome]) for key, e in a["_by_episode"].items()}
+        y = {key: float(e[outcome]) for key, e in b["_by_episode"].items()}
+        d = paired_difference(x, y, cluster=lambda key: key[0])
+        out[name] = {k: (v if k.startswith("n_") else 100 * v) for k, v in d.items()}
+    x = {key: e["sum_reward"] for key, e in a["_by_episode"].items()}
+    y = {key: e["sum_reward"] for key, e in b["_by_episode"].items()}
+    ratio = paired_ratio_of_means(x, y, cluster=lambda key: key[0])
+    if ratio is not None:
+        out["over_this_reward_ratio"] = ratio
+    return out
 
 
 def _diff(d: dict | None) -> str:
@@ -144,6 +187,35 @@ def _diff(d: dict | None) -> str:
         return ""
     seeds = f", {d['n_clusters']} seeds" if d.get("n_clusters", 1) > 1 else ""
     return f"{d['mean']:+.0f} [{d['low']:+.0f}, {d['high']:+.0f}] ({d['n_pairs']} pairs{seeds})"
+
+
+def _ratio(d: dict | None) -> str:
+    return f"{d['ratio']:.2f} [{d['low']:.2f}, {d['high']:.2f}]" if d else ""
+
+
+def format_pairs_markdown(summary: dict) -> str:
+    """Every pair of methods at the same task and budget on the episodes both have (the main
+    table compares each method with trajfm only): ``a - b`` in success points (and S1, progress
+    where both have them) and the reward ratio ``a / b``. Empty where no two methods share episodes."""
+    pairs = summary.get("pairs", [])
+    if not pairs:
+        return ""
+    phases = any("minus_this_s1_pct" in p for p in pairs)
+    graded = any("minus_this_progress_pct" in p for p in pairs)
+    head = ["task", "train steps", "a", "b", "a - b, success points [95%]"]
+    head += ["a - b, S1 points [95%]"] if phases else []
+    head += ["a - b, progress points [95%]"] if graded else []
+    head += ["a / b, reward [95%]"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for p in pairs:
+        cols = [p["task"], _steps_label(p), p["a"], p["b"], _diff(p.get("minus_this_success_pct"))]
+        if phases:
+            cols.append(_diff(p.get("minus_this_s1_pct")))
+        if graded:
+            cols.append(_diff(p.get("minus_this_progress_pct")))
+        cols.append(_ratio(p.get("over_this_reward_ratio")))
+        lines.append("| " + " | ".join(cols) + " |")
+    return "\n".join(lines)
 
 
 def format_markdown(summary: dict) -> str:
@@ -158,7 +230,7 @@ def format_markdown(summary: dict) -> str:
     head += ["success % per seed [95% seeds + episodes bootstrap]"] if seeds else []
     head += ["S1 % [95%]"] if phases else []
     head += ["progress x 100 [95% bootstrap]"] if graded else []
-    head += ["reward [95% bootstrap]", "trajfm - this, success points [95%]"]
+    head += ["reward [95% bootstrap]", "trajfm - this, success points [95%]", "trajfm / this, reward [95%]"]
     head += ["trajfm - this, S1 points [95%]"] if phases else []
     head += ["trajfm - this, progress points [95%]"] if graded else []
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -176,7 +248,7 @@ def format_markdown(summary: dict) -> str:
             pm, pci = r.get("progress_mean"), r.get("progress_ci")
             cols.append(f"{100 * pm:.1f} [{100 * pci[0]:.1f}, {100 * pci[1]:.1f}]" if pm is not None else "")
         cols += [f"{r['reward_mean']:.1f} [{r['reward_ci'][0]:.1f}, {r['reward_ci'][1]:.1f}]",
-                 _diff(r.get("trajfm_minus_this_success_pct"))]  # fmt: skip
+                 _diff(r.get("trajfm_minus_this_success_pct")), _ratio(r.get("trajfm_over_this_reward_ratio"))]  # fmt: skip
         if phases:
             cols.append(_diff(r.get("trajfm_minus_this_s1_pct")))
         if graded:
@@ -316,7 +388,11 @@ def plot_training_loss(summary: dict, path: Path) -> Path | None:
             for seed, curve in r["train_curves"].items():
                 ax.plot([c["step"] for c in curve], [c["loss"] for c in curve],
                         label=f"{r['task']} {r['train_steps']} steps, seed {seed}")  # fmt: skip
-        ax.set_yscale("log")
+        losses = [c["loss"] for r in rows if r["method"] == method for curve in r["train_curves"].values() for c in curve]
+        if min(losses, default=1.0) > 0:
+            ax.set_yscale("log")
+        else:  # the log rounds to 3 decimals, so a small loss reads 0.000: linear below 1e-3
+            ax.set_yscale("symlog", linthresh=1e-3)
         ax.set_xlabel("step")
         ax.set_ylabel("training loss (logged average, 3 decimals)")
         ax.set_title(method, fontsize=9)
@@ -358,7 +434,12 @@ def run(cfg: ReportConfig) -> dict:
     markdown = format_markdown(summary)
     out = Path(cfg.results_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "report.md").write_text(markdown + "\n")
+    pairs = format_pairs_markdown(summary)
+    text = markdown + "\n"
+    if pairs:
+        text += ("\n## Every pair of methods\n\nOn the (training seed, evaluation seed) episodes both have, "
+                 "clustered by training seed.\n\n" + pairs + "\n")  # fmt: skip
+    (out / "report.md").write_text(text)
     (out / "report.json").write_text(json.dumps(summary, indent=2))
     if cfg.readme is not None:
         write_readme_table(Path(cfg.readme), markdown, summary["sources"])

@@ -9,6 +9,9 @@
 - :func:`paired_difference`: the mean difference of two methods on the same evaluation episodes
   (matched by evaluation seed), with a percentile bootstrap interval over the matched pairs
   (clustered by training seed when asked).
+- :func:`paired_ratio_of_means`: the ratio of two methods' mean rewards on the same evaluation
+  episodes, with the same (clustered) bootstrap over the matched pairs: the comparison to make
+  when the reward's scale is not the paper's (MetaWorld v3 against the paper's v2).
 """
 
 from __future__ import annotations
@@ -92,3 +95,39 @@ def paired_difference(
         low, high = cluster_bootstrap_mean_interval(list(groups.values()), confidence, n_resamples, seed)
         out["n_clusters"] = len(groups)
     return {**out, "low": low, "high": high}
+
+
+def paired_ratio_of_means(
+    a: dict, b: dict, confidence: float = 0.95, n_resamples: int = 10_000, seed: int = 0, cluster=None
+) -> dict | None:
+    """``mean(a) / mean(b)`` over the keys both share, with a percentile bootstrap interval that
+    resamples the matched pairs (both methods' values of a key stay together), two-stage by
+    ``cluster`` as in :func:`paired_difference`. None where ``b``'s mean on the shared keys is not
+    positive (a ratio of rewards only means something against a positive reference). Resamples
+    whose denominator is not positive are left out of the interval."""
+    keys = sorted(set(a) & set(b))
+    if not keys:
+        raise ValueError("paired_ratio_of_means: the two results share no evaluation episode")
+    x = np.array([float(a[k]) for k in keys])
+    y = np.array([float(b[k]) for k in keys])
+    if y.mean() <= 0:
+        return None
+    out = {"ratio": float(x.mean() / y.mean()), "n_pairs": len(keys)}
+    rng = np.random.default_rng(seed)
+    if cluster is None:
+        picks = rng.integers(0, len(keys), size=(n_resamples, len(keys)))
+        num, den = x[picks].sum(axis=1), y[picks].sum(axis=1)
+    else:
+        groups: dict = {}
+        for i, k in enumerate(keys):
+            groups.setdefault(cluster(k), []).append(i)
+        members = [np.asarray(g) for g in groups.values()]
+        num, den = np.empty(n_resamples), np.empty(n_resamples)
+        for r, pick in enumerate(rng.integers(0, len(members), size=(n_resamples, len(members)))):
+            idx = np.concatenate([members[j][rng.integers(0, members[j].size, size=members[j].size)] for j in pick])
+            num[r], den[r] = x[idx].sum(), y[idx].sum()
+        out["n_clusters"] = len(members)
+    ok = den > 0
+    alpha = (1 - confidence) / 2
+    low, high = np.quantile(num[ok] / den[ok], [alpha, 1 - alpha])
+    return {**out, "low": float(low), "high": float(high)}
