@@ -406,3 +406,17 @@ def test_single_budget_report_draws_no_budget_curve(tmp_path):
     report.run(report.ReportConfig(results_dir=tmp_path))
     assert (tmp_path / "success.png").exists()
     assert not (tmp_path / "success_vs_steps.png").exists() and not (tmp_path / "train_loss.png").exists()
+
+
+def test_training_loss_that_logs_as_zero_still_draws(tmp_path):
+    """lerobot-train logs 3 decimals, so a small loss reads 0.000: the loss panel must not drop it
+    or warn about a log axis with no positive values (it goes linear below 1e-3)."""
+    import warnings
+
+    cell = _fake_cell("ddpm", 800, [True])
+    cell["train_curve"] = [{"step": 400, "loss": 0.0}, {"step": 800, "loss": 0.0}]
+    (tmp_path / "a.json").write_text(json.dumps(cell))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        summary = report.summarise(report.load_cells(tmp_path))
+        assert report.plot_training_loss(summary, tmp_path / "loss.png").stat().st_size > 1000
