@@ -420,3 +420,29 @@ def test_training_loss_that_logs_as_zero_still_draws(tmp_path):
         warnings.simplefilter("error")
         summary = report.summarise(report.load_cells(tmp_path))
         assert report.plot_training_loss(summary, tmp_path / "loss.png").stat().st_size > 1000
+
+
+def test_resuming_with_another_budget_is_refused(tmp_path):
+    """A finished cell is skipped only if it ran with the budget asked now: a results dir of 2400-step
+    cells resumed with --steps=800 would otherwise report 2400-step numbers as this run's."""
+    from dataclasses import asdict
+
+    spec = harness.GRIDS["smoke"]
+    name = f"{spec.tasks[0]}__{spec.methods[0]}__seed{spec.seeds[0]}"
+    cell = {"grid": asdict(spec), "cell": {"eval_episodes": spec.eval_episodes}, "episodes": []}
+    (tmp_path / f"{name}.json").write_text(json.dumps(cell))
+    cfg = harness.ExperimentConfig(grid="smoke", results_dir=tmp_path, work_dir=tmp_path / "work", dry_run=True)
+    assert harness.run(cfg)[name] == "finished earlier"
+    with pytest.raises(ValueError, match=rf"{name} \(steps: recorded {spec.steps}, asked 8\).*--results_dir"):
+        harness.run(replace(cfg, steps=8))
+    with pytest.raises(ValueError, match="eval_episodes: recorded 2, asked 5"):
+        harness.run(replace(cfg, eval_episodes=5))
+    # a cell written before a field existed is not compared on it
+    del cell["grid"]["aux_batch_fraction"]
+    (tmp_path / f"{name}.json").write_text(json.dumps(cell))
+    assert harness.resume_conflicts(tmp_path / f"{name}.json", replace(spec, aux_batch_fraction=0.5),
+                                    harness.grid_cells(spec)[0]) == []  # fmt: skip
+    (tmp_path / f"{name}.json").write_text("{not json")
+    with pytest.raises(ValueError, match="cannot be read"):
+        harness.run(cfg)
+    assert (tmp_path / f"{name}.json").read_text() == "{not json"  # left as it was

@@ -191,6 +191,33 @@ def check_spec(spec: GridSpec) -> None:
         raise ValueError(f"--eval_checkpoints {bad}: each must lie strictly between 0 and the {spec.steps} training steps")
 
 
+# The budget a finished cell's numbers depend on. Resuming a results dir with other values would
+# put cells of two budgets under one name in one report, so it is refused.
+RESUME_FIELDS = ("num_demos", "demo_seed", "num_points", "steps", "batch_size", "preset", "aux_batch_fraction",
+                 "eval_seed", "extra_train_args", "extra_eval_args")  # fmt: skip
+
+
+def resume_conflicts(path: Path, spec: GridSpec, cell: Cell) -> list[str]:
+    """How the finished cell at ``path`` was run differently from what ``spec`` asks now
+    ("field: recorded X, asked Y"), or [] if it is the same cell. Fields a cell predates are not
+    compared. An unreadable cell file is an error naming it (never treated as to-do and overwritten)."""
+    try:
+        recorded = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: a finished cell's file that cannot be read ({err}); move it away to rerun the cell") from err
+    grid = recorded.get("grid", {})
+    asked = {**asdict(spec), "eval_episodes": cell.eval_episodes}
+    grid = {**grid, "eval_episodes": recorded.get("cell", {}).get("eval_episodes")}
+    out = []
+    for name in (*RESUME_FIELDS, "eval_episodes"):
+        have, want = grid.get(name), asked[name]
+        if have is None:
+            continue
+        if (list(have) if isinstance(have, list | tuple) else have) != (list(want) if isinstance(want, list | tuple) else want):
+            out.append(f"{name}: recorded {have!r}, asked {want!r}")
+    return out
+
+
 def grid_cells(spec: GridSpec) -> list[Cell]:
     check_spec(spec)
     cells = [Cell(t, m, s, spec.eval_episodes, c) for t in spec.tasks for m in spec.methods for s in spec.seeds
@@ -477,6 +504,16 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
         if unknown:
             raise ValueError(f"unknown --cells {unknown}; this grid has {sorted(names)}")
         cells = [c for c in cells if c.name in cfg.cells]
+    conflicts = {c.name: resume_conflicts(results / f"{c.name}.json", spec, c)
+                 for c in cells if (results / f"{c.name}.json").exists()}  # fmt: skip
+    conflicts = {name: why for name, why in conflicts.items() if why}
+    if conflicts:
+        details = "; ".join(f"{name} ({', '.join(why)})" for name, why in sorted(conflicts.items()))
+        raise ValueError(
+            f"{results} already holds cells run with another budget than this command asks: {details}. "
+            "Pass another --results_dir for this budget (lerobot-trajfm-experiment-report --include puts "
+            "them side by side), or the recorded values to resume this one."
+        )
     status = {}
     for i, cell in enumerate(cells, 1):
         if (results / f"{cell.name}.json").exists():
