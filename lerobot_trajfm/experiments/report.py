@@ -393,6 +393,7 @@ def plot_training_loss(summary: dict, path: Path) -> Path | None:
             ax.set_yscale("log")
         else:  # the log rounds to 3 decimals, so a small loss reads 0.000: linear below 1e-3
             ax.set_yscale("symlog", linthresh=1e-3)
+            ax.set_ylim(bottom=0)  # a loss is never negative
         ax.set_xlabel("step")
         ax.set_ylabel("training loss (logged average, 3 decimals)")
         ax.set_title(method, fontsize=9)
