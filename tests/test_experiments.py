@@ -446,3 +446,6 @@ def test_resuming_with_another_budget_is_refused(tmp_path):
     with pytest.raises(ValueError, match="cannot be read"):
         harness.run(cfg)
     assert (tmp_path / f"{name}.json").read_text() == "{not json"  # left as it was
+    (tmp_path / f"{name}.json").write_text("[]")
+    with pytest.raises(ValueError, match="not a cell result"):
+        harness.run(cfg)

@@ -207,16 +207,14 @@ def resume_conflicts(path: Path, spec: GridSpec, cell: Cell) -> list[str]:
         recorded = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: a finished cell's file that cannot be read ({err}); move it away to rerun the cell") from err
-    grid = recorded.get("grid", {})
-    asked = {**asdict(spec), "eval_episodes": cell.eval_episodes}
-    grid = {**grid, "eval_episodes": recorded.get("cell", {}).get("eval_episodes")}
+    if not isinstance(recorded, dict):
+        raise ValueError(f"{path}: not a cell result (a JSON object); move it away to rerun the cell")
+    recorded_as = {**recorded.get("grid", {}), "eval_episodes": recorded.get("cell", {}).get("eval_episodes")}
+    asked = json.loads(json.dumps({**asdict(spec), "eval_episodes": cell.eval_episodes}))  # as the JSON holds it
     out = []
     for name in (*RESUME_FIELDS, "eval_episodes"):
-        have, want = grid.get(name), asked[name]
-        if have is None:
-            continue
-        if (list(have) if isinstance(have, list | tuple) else have) != (list(want) if isinstance(want, list | tuple) else want):
-            out.append(f"{name}: recorded {have!r}, asked {want!r}")
+        if recorded_as.get(name) is not None and recorded_as[name] != asked[name]:
+            out.append(f"{name}: recorded {recorded_as[name]!r}, asked {asked[name]!r}")
     return out
 
 

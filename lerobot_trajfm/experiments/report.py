@@ -128,19 +128,17 @@ def summarise(cells: list[dict]) -> dict:
             row.update(progress_mean=sum(progress) / n, progress_ci=list(bootstrap_mean_interval(progress)))
         row["_by_episode"] = {(seed, e["seed"]): e for seed, e in episodes}
         rows[(task, method, steps, run_steps)] = row
-    for (task, method, steps, run_steps), row in rows.items():
-        ref = rows.get((task, REFERENCE, steps, run_steps))
-        if ref is not None and method != REFERENCE:
-            for name, value in _compare(ref, row).items():
-                row[f"trajfm_{name}"] = value
     pairs = []
     for (task, steps, run_steps), members in _by_budget(rows).items():
         for i, a in enumerate(members):
             for b in members[i + 1:]:
                 compared = _compare(a, b)
-                if compared:
-                    pairs.append({"task": task, "train_steps": steps, "run_steps": run_steps,
-                                  "a": a["method"], "b": b["method"], **compared})  # fmt: skip
+                if not compared:
+                    continue
+                pairs.append({"task": task, "train_steps": steps, "run_steps": run_steps,
+                              "a": a["method"], "b": b["method"], **compared})  # fmt: skip
+                if a["method"] == REFERENCE:  # the main table's trajfm columns
+                    b.update({f"trajfm_{name}": value for name, value in compared.items()})
     for row in rows.values():
         del row["_by_episode"]
     return {"rows": list(rows.values()), "pairs": pairs}
@@ -149,9 +147,10 @@ def summarise(cells: list[dict]) -> dict:
 def _by_budget(rows: dict) -> dict[tuple[str, int, int], list[dict]]:
     """The rows of each (task, steps, run steps), ``trajfm`` first, then by method name."""
     out: dict[tuple[str, int, int], list[dict]] = defaultdict(list)
-    for (task, method, steps, run_steps), row in sorted(rows.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][3],
-                                                                                    kv[0][1] != REFERENCE, kv[0][1])):  # fmt: skip
+    for (task, method, steps, run_steps), row in sorted(rows.items()):
         out[(task, steps, run_steps)].append(row)
+    for members in out.values():
+        members.sort(key=lambda r: (r["method"] != REFERENCE, r["method"]))
     return out
 
 

@@ -34,6 +34,24 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
     return float(ci.low), float(ci.high)
 
 
+def _bootstrap_indices(sizes: Sequence[int], n_resamples: int, rng: np.random.Generator):
+    """Index sets of ``n_resamples`` bootstrap resamples of values laid out cluster after cluster
+    (``sizes``: each cluster's count). One cluster: the ordinary bootstrap, as one
+    (n_resamples, n) array. Several: two-stage, a list of arrays (draw as many clusters as there
+    are with replacement, then each drawn cluster's values with replacement)."""
+    if len(sizes) == 1:
+        return rng.integers(0, sizes[0], size=(n_resamples, sizes[0]))
+    offsets = np.cumsum([0, *sizes[:-1]])
+    picks = rng.integers(0, len(sizes), size=(n_resamples, len(sizes)))
+    return [np.concatenate([offsets[j] + rng.integers(0, sizes[j], size=sizes[j]) for j in pick]) for pick in picks]
+
+
+def _percentiles(stats: np.ndarray, confidence: float) -> tuple[float, float]:
+    alpha = (1 - confidence) / 2
+    low, high = np.quantile(stats, [alpha, 1 - alpha])
+    return float(low), float(high)
+
+
 def bootstrap_mean_interval(
     values: Sequence[float], confidence: float = 0.95, n_resamples: int = 10_000, seed: int = 0
 ) -> tuple[float, float]:
@@ -42,11 +60,8 @@ def bootstrap_mean_interval(
     x = np.asarray(values, dtype=np.float64)
     if x.size == 0:
         raise ValueError("bootstrap_mean_interval needs at least one value")
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, x.size, size=(n_resamples, x.size))].mean(axis=1)
-    alpha = (1 - confidence) / 2
-    low, high = np.quantile(means, [alpha, 1 - alpha])
-    return float(low), float(high)
+    idx = _bootstrap_indices([x.size], n_resamples, np.random.default_rng(seed))
+    return _percentiles(x[idx].mean(axis=1), confidence)
 
 
 def cluster_bootstrap_mean_interval(
@@ -62,15 +77,9 @@ def cluster_bootstrap_mean_interval(
         raise ValueError("cluster_bootstrap_mean_interval needs at least one cluster and no empty cluster")
     if len(groups) == 1:
         return bootstrap_mean_interval(groups[0], confidence, n_resamples, seed)
-    rng = np.random.default_rng(seed)
-    picks = rng.integers(0, len(groups), size=(n_resamples, len(groups)))
-    means = np.empty(n_resamples)
-    for i, pick in enumerate(picks):
-        drawn = [groups[j][rng.integers(0, groups[j].size, size=groups[j].size)] for j in pick]
-        means[i] = np.concatenate(drawn).mean()
-    alpha = (1 - confidence) / 2
-    low, high = np.quantile(means, [alpha, 1 - alpha])
-    return float(low), float(high)
+    x = np.concatenate(groups)
+    idx = _bootstrap_indices([g.size for g in groups], n_resamples, np.random.default_rng(seed))
+    return _percentiles(np.array([x[i].mean() for i in idx]), confidence)
 
 
 def paired_difference(
@@ -113,21 +122,16 @@ def paired_ratio_of_means(
     if y.mean() <= 0:
         return None
     out = {"ratio": float(x.mean() / y.mean()), "n_pairs": len(keys)}
-    rng = np.random.default_rng(seed)
-    if cluster is None:
-        picks = rng.integers(0, len(keys), size=(n_resamples, len(keys)))
-        num, den = x[picks].sum(axis=1), y[picks].sum(axis=1)
-    else:
+    sizes = [len(keys)]
+    if cluster is not None:
         groups: dict = {}
         for i, k in enumerate(keys):
             groups.setdefault(cluster(k), []).append(i)
-        members = [np.asarray(g) for g in groups.values()]
-        num, den = np.empty(n_resamples), np.empty(n_resamples)
-        for r, pick in enumerate(rng.integers(0, len(members), size=(n_resamples, len(members)))):
-            idx = np.concatenate([members[j][rng.integers(0, members[j].size, size=members[j].size)] for j in pick])
-            num[r], den[r] = x[idx].sum(), y[idx].sum()
-        out["n_clusters"] = len(members)
+        order = np.concatenate([np.asarray(g) for g in groups.values()])  # cluster after cluster
+        x, y, sizes = x[order], y[order], [len(g) for g in groups.values()]
+        out["n_clusters"] = len(groups)
+    idx = _bootstrap_indices(sizes, n_resamples, np.random.default_rng(seed))
+    num, den = np.array([x[i].sum() for i in idx]), np.array([y[i].sum() for i in idx])
     ok = den > 0
-    alpha = (1 - confidence) / 2
-    low, high = np.quantile(num[ok] / den[ok], [alpha, 1 - alpha])
-    return {**out, "low": float(low), "high": float(high)}
+    low, high = _percentiles(num[ok] / den[ok], confidence)
+    return {**out, "low": low, "high": high}
