@@ -9,6 +9,31 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 
+def rgbd_env_features(
+    cameras: list[str], height: int, width: int, *, action_dim: int, state_dim: int
+) -> tuple[dict[str, PolicyFeature], dict[str, str]]:
+    """The env features of an RGB-D env and their LeRobot names (``EnvConfig.features_map``).
+
+    Per camera: ``pixels/<cam>`` (H, W, 3) -> ``observation.images.<cam>``, ``images.<cam>_depth``
+    (H, W, 1, metres) -> ``observation.images.<cam>_depth`` and ``camera_pose.<cam>`` (4, 4
+    camera-to-world) -> ``observation.camera_pose.<cam>``; plus ``agent_pos`` -> ``observation.state``
+    and the action.
+    """
+    features = {
+        ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,)),
+        "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
+    }
+    features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
+    for cam in cameras:
+        features[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(height, width, 3))
+        features_map[f"pixels/{cam}"] = f"observation.images.{cam}"
+        features[f"images.{cam}_depth"] = PolicyFeature(type=FeatureType.VISUAL, shape=(height, width, 1))
+        features_map[f"images.{cam}_depth"] = f"observation.images.{cam}_depth"
+        features[f"camera_pose.{cam}"] = PolicyFeature(type=FeatureType.STATE, shape=(4, 4))
+        features_map[f"camera_pose.{cam}"] = f"observation.camera_pose.{cam}"
+    return features, features_map
+
+
 @EnvConfig.register_subclass("metaworld_rgbd")
 @dataclass
 class MetaworldRGBDEnvConfig(EnvConfig):
@@ -51,17 +76,9 @@ class MetaworldRGBDEnvConfig(EnvConfig):
         metaworld_tasks(self.task)  # a clear error for unknown task names, at parse time
         if not self.cameras:
             raise ValueError("env.cameras must name at least one camera")
-        h = w = self.image_size
-        self.features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,))}
-        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
-        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(4,))
-        for cam in self.cameras:
-            self.features[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 3))
-            self.features_map[f"pixels/{cam}"] = f"observation.images.{cam}"
-            self.features[f"images.{cam}_depth"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 1))
-            self.features_map[f"images.{cam}_depth"] = f"observation.images.{cam}_depth"
-            self.features[f"camera_pose.{cam}"] = PolicyFeature(type=FeatureType.STATE, shape=(4, 4))
-            self.features_map[f"camera_pose.{cam}"] = f"observation.camera_pose.{cam}"
+        self.features, self.features_map = rgbd_env_features(
+            self.cameras, self.image_size, self.image_size, action_dim=4, state_dim=4
+        )
 
     @property
     def gym_kwargs(self) -> dict:
@@ -110,17 +127,9 @@ class FR3KitchenRGBDEnvConfig(EnvConfig):
         check_task(self.task)
         if not self.cameras:
             raise ValueError("env.cameras must name at least one camera")
-        h, w = self.image_height, self.image_width
-        self.features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))}
-        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
-        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(21,))
-        for cam in self.cameras:
-            self.features[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 3))
-            self.features_map[f"pixels/{cam}"] = f"observation.images.{cam}"
-            self.features[f"images.{cam}_depth"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 1))
-            self.features_map[f"images.{cam}_depth"] = f"observation.images.{cam}_depth"
-            self.features[f"camera_pose.{cam}"] = PolicyFeature(type=FeatureType.STATE, shape=(4, 4))
-            self.features_map[f"camera_pose.{cam}"] = f"observation.camera_pose.{cam}"
+        self.features, self.features_map = rgbd_env_features(
+            self.cameras, self.image_height, self.image_width, action_dim=7, state_dim=21
+        )
 
     @property
     def gym_kwargs(self) -> dict:
