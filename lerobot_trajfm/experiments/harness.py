@@ -15,9 +15,9 @@ How it accumulates: a cell's result lands in ``<results_dir>/<cell>.json`` only 
 training and evaluation both finished (written to a temporary file and renamed), so a grid can be
 interrupted, resumed, and split across runs and machines: finished cells are skipped, an
 interrupted cell leaves no JSON and is redone (its half-written training directory is removed
-first). A finished cell counts only at the budget it ran with: resuming a results dir with other
-steps, demos, points, batch, preset or evaluation episodes is refused before anything runs
-(:func:`resume_conflicts`). Demos and clouds are recorded once per task into ``<work_dir>/data``; cells whose training
+first). A finished cell counts only at the budget it ran with: resuming a results dir with another
+value of any :data:`RESUME_FIELDS` (steps, demos, points, batch, preset, seeds, extra args) or other
+evaluation episodes is refused before anything runs (:func:`resume_conflicts`). Demos and clouds are recorded once per task into ``<work_dir>/data``; cells whose training
 flags are identical (a method and its inference-only ablations, e.g. Euler at eval) share one
 training run. Checkpoints stay in ``work_dir`` (outside git); commit only ``results_dir``.
 

@@ -46,6 +46,13 @@ def _bootstrap_indices(sizes: Sequence[int], n_resamples: int, rng: np.random.Ge
     return [np.concatenate([offsets[j] + rng.integers(0, sizes[j], size=sizes[j]) for j in pick]) for pick in picks]
 
 
+def _resampled_sums(values: np.ndarray, idx) -> np.ndarray:
+    """The sum of ``values`` in each resample of :func:`_bootstrap_indices` (vectorised for one cluster)."""
+    if isinstance(idx, np.ndarray):
+        return values[idx].sum(axis=1)
+    return np.array([values[i].sum() for i in idx])
+
+
 def _percentiles(stats: np.ndarray, confidence: float) -> tuple[float, float]:
     alpha = (1 - confidence) / 2
     low, high = np.quantile(stats, [alpha, 1 - alpha])
@@ -131,7 +138,7 @@ def paired_ratio_of_means(
         x, y, sizes = x[order], y[order], [len(g) for g in groups.values()]
         out["n_clusters"] = len(groups)
     idx = _bootstrap_indices(sizes, n_resamples, np.random.default_rng(seed))
-    num, den = np.array([x[i].sum() for i in idx]), np.array([y[i].sum() for i in idx])
+    num, den = _resampled_sums(x, idx), _resampled_sums(y, idx)
     ok = den > 0
     low, high = _percentiles(num[ok] / den[ok], confidence)
     return {**out, "low": low, "high": high}
