@@ -1,12 +1,29 @@
-"""Safe local dataset I/O: load by path, write into a hidden directory, move into place when done."""
+"""Safe local I/O: load a dataset by path; write a dataset or a JSON file under a hidden name and
+move it into place only when it is complete, so an interrupted writer never leaves a file or
+directory that looks finished."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+
+def write_json_atomic(path: Path, obj, *, indent: int | None = 2) -> Path:
+    """Write ``obj`` as JSON to ``path`` through a hidden temporary sibling and an atomic rename:
+    readers see the old file or the whole new one, never half of it."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(json.dumps(obj, indent=indent))
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
 
 
 def load_local_dataset(root: Path, repo_id: str | None = None, **kwargs):

@@ -140,8 +140,9 @@ def add_phase_summary(eval_info_path) -> dict:
     episode's max_reward: its best graded progress), and ``s1_pc``, ``s2_given_s1_pc``,
     ``overall_pc``, ``mean_progress``."""
     import json
-    import os
     from pathlib import Path
+
+    from ..datasets.io import write_json_atomic
 
     path = Path(eval_info_path)
     info = json.loads(path.read_text())
@@ -164,9 +165,7 @@ def add_phase_summary(eval_info_path) -> dict:
         "per_episode": rows,
     }
     info["fr3_kitchen_phases"] = summary
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(info, indent=2))
-    os.replace(tmp, path)
+    write_json_atomic(path, info, indent=2)
     return summary
 
 

@@ -44,6 +44,8 @@ from pathlib import Path
 
 import draccus
 
+from ..datasets.io import write_json_atomic
+
 logger = logging.getLogger(__name__)
 
 _FLOWPOLICY = ("--policy.objective=consistency_fm", "--policy.cfm_segments=2", "--policy.cfm_delta=0.01",
@@ -477,9 +479,7 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
         **evaluation,
     }
     results.mkdir(parents=True, exist_ok=True)
-    tmp = results / f".{cell.name}.json.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, results / f"{cell.name}.json")  # only now does the cell look finished
+    write_json_atomic(results / f"{cell.name}.json", result, indent=2)  # only now does the cell look finished
     return result
 
 

@@ -22,12 +22,12 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import draccus
 
+from ..datasets.io import write_json_atomic
 from ..geometry.pointcloud import CameraCalibration
 from .dataset_format import DEPTH, DatasetFormatError
 from .embodiments import EMBODIMENTS, embodiment
@@ -97,9 +97,7 @@ def attach_calibration(cfg: AttachCalibrationConfig) -> dict[str, dict]:
     for cam, calibration in attached.items():
         features[DEPTH.format(camera=cam)].setdefault("info", {})["calibration"] = calibration
     path = root / "meta" / "info.json"
-    tmp = path.with_name(f".info.json.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(info, indent=4))
-    os.replace(tmp, path)
+    write_json_atomic(path, info, indent=4)
     logger.info("Attached the calibrations of %s (from %s) to %s", sorted(attached), source, path)
     return attached
 

@@ -18,9 +18,7 @@ The source dataset is opened read-only and never written to.
 
 from __future__ import annotations
 
-import json
 import logging
-import os
 import signal
 import time
 from pathlib import Path
@@ -28,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ...datasets.io import write_json_atomic
 from ..dataset_format import DEPTH, IMAGE, DatasetFormatError, camera_pose, check_features
 from ..embodiments import Embodiment
 from .base import CameraInfo, RobotBackend, SensorFrame
@@ -253,9 +252,7 @@ class ReplayBackend(RobotBackend):
             return
         path = Path(self.config.report_path).expanduser()
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(self.report(), indent=1))
-        os.replace(tmp, path)
+        write_json_atomic(path, self.report(), indent=1)
         logger.info("%s: wrote the deviation report to %s", self.label, path)
 
     def _finish(self) -> None:

@@ -13,14 +13,13 @@ results as JSON.
 
 from __future__ import annotations
 
-import json
 import logging
-import os
 import signal
 from pathlib import Path
 
 import numpy as np
 
+from ...datasets.io import write_json_atomic
 from ..embodiments import Embodiment
 from .base import CameraInfo, RobotBackend, SensorFrame
 
@@ -127,10 +126,8 @@ class SimBackend(RobotBackend):
             return
         path = Path(self.config.report_path).expanduser()
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps({"robot": self.embodiment.name, "backend": self.name, "task": self.task,
-                                   "episodes": self.results}, indent=1))  # fmt: skip
-        os.replace(tmp, path)
+        write_json_atomic(path, {"robot": self.embodiment.name, "backend": self.name, "task": self.task,
+                                 "episodes": self.results}, indent=1)  # fmt: skip
 
 
 def _graceful_handler_installed() -> bool:
