@@ -21,6 +21,11 @@ from lerobot_trajfm import TrajFMConfig
 from lerobot_trajfm.policy.modeling_trajfm import TrajFMPolicy
 
 FROZEN = Path(__file__).parent / "data" / "frozen_0.1.0"
+# The network's actions match the reference up to float32 rounding: the reference was computed on
+# another CPU, and convolution and matmul kernels differ between CPU generations (AVX-512 vs AVX2
+# here: 1.2e-7 apart). Loading the wrong weights or defaults moves them by orders of magnitude more
+# (checked against a freshly initialised policy below). The processors' elementwise arithmetic stays exact.
+NETWORK_TOL = {"rtol": 1e-5, "atol": 1e-5}
 
 
 def reference() -> dict[str, torch.Tensor]:
@@ -42,7 +47,10 @@ def test_0_1_0_checkpoint_loads_and_gives_the_same_actions():
     policy = TrajFMPolicy.from_pretrained(FROZEN).eval()
     assert int(policy.ema.n_averaged) == 2
     assert int(policy.train_step) == 2  # the step count is recovered from the EMA's counter
-    torch.testing.assert_close(act(policy, ref), ref["actions"], rtol=0, atol=0)
+    torch.testing.assert_close(act(policy, ref), ref["actions"], **NETWORK_TOL)
+    torch.manual_seed(0)
+    untrained = TrajFMPolicy(TrajFMConfig.from_pretrained(FROZEN)).eval()
+    assert (act(untrained, ref) - ref["actions"]).abs().max() > 100 * NETWORK_TOL["atol"]  # the tolerance can fail
 
 
 def test_0_1_0_processors_load_and_give_the_same_inputs_and_actions():
@@ -76,7 +84,7 @@ def test_a_field_missing_from_an_old_config_takes_its_default(tmp_path):
     assert policy.config.compile is defaults.compile and policy.config.aux_batch_fraction == defaults.aux_batch_fraction
     assert policy.config.ema_min_decay == defaults.ema_min_decay
     ref = reference()
-    torch.testing.assert_close(act(policy, ref), ref["actions"], rtol=0, atol=0)
+    torch.testing.assert_close(act(policy, ref), ref["actions"], **NETWORK_TOL)
 
 
 def test_an_unknown_field_in_config_is_an_error_naming_it(tmp_path):
