@@ -22,8 +22,8 @@ from lerobot_trajfm.policy.modeling_trajfm import TrajFMPolicy
 
 FROZEN = Path(__file__).parent / "data" / "frozen_0.1.0"
 # The network's actions match the reference up to float32 rounding: the reference was computed on
-# another CPU, and convolution and matmul kernels differ between CPU generations (AVX-512 vs AVX2
-# here: 1.2e-7 apart). Loading the wrong weights or defaults moves them by orders of magnitude more
+# another CPU (an Intel Xeon VM), and convolution and matmul kernels round differently on other CPUs
+# (an AMD EPYC with AVX2: 1.2e-7 apart). Loading the wrong weights or defaults moves them by orders of magnitude more
 # (checked against a freshly initialised policy below). The processors' elementwise arithmetic stays exact.
 NETWORK_TOL = {"rtol": 1e-5, "atol": 1e-5}
 
