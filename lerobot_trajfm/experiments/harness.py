@@ -335,6 +335,19 @@ def training_curve(log_text: str, log_freq: int) -> list[dict]:
     return rows
 
 
+def _read_train_done(done: Path) -> dict | None:
+    """The record of a finished training, or None when there is none or it cannot be read (a marker
+    left half-written by a run of an older version): that training is then done again, not trusted."""
+    if not done.is_file():
+        return None
+    try:
+        record = json.loads(done.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        logger.warning("%s is unreadable: training %s again", done, done.parent.name)
+        return None
+    return record if isinstance(record, dict) and "seconds" in record else None
+
+
 def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> tuple[Path, dict, list[str]]:
     """Train (or reuse a finished training with identical flags); returns the checkpoint and the
     training's record (its own wall-clock and loss curve, kept with it, so a reusing cell reports them
@@ -351,15 +364,15 @@ def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> 
         f"--save_freq={_save_freq(spec)}", f"--log_freq={log_freq}", "--num_workers=0", f"--seed={cell.seed}",
         *method_flags(cell.method)[0], *spec.extra_train_args,
     ]  # fmt: skip
-    if done.exists() and checkpoint.exists():
-        record = json.loads(done.read_text())
+    record = _read_train_done(done) if checkpoint.exists() else None
+    if record is not None:
         return checkpoint, {**record, "reused": True}, cmd  # shared with an earlier cell (or run)
     if out.exists():
         shutil.rmtree(out)  # an interrupted training: start it again
     log = work / "logs" / cell.task / f"{out.name}_train.log"  # named like the training, not the cell
     seconds = _run(cmd, log)
     record = {"seconds": seconds, "command": cmd, "curve": training_curve(log.read_text(errors="replace"), log_freq)}
-    done.write_text(json.dumps(record))
+    write_json_atomic(done, record, indent=None)  # the marker appears whole or not at all
     return checkpoint, {**record, "reused": False}, cmd
 
 
