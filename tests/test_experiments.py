@@ -401,6 +401,55 @@ def test_budget_sweep_report_keeps_budgets_apart(tmp_path):
         report.run(report.ReportConfig(results_dir=out, include=[tmp_path / "missing"]))
 
 
+def test_cells_on_other_demos_are_rows_of_their_own(tmp_path):
+    """Cells trained on 20 and on 50 demos are different budgets: their own rows (not a duplicate
+    training), methods paired only on the same demos, and each method against itself across
+    budgets in a table of its own, from hand-computed values."""
+
+    def cell(method, steps, demos, successes, demo_seed=0):
+        c = _fake_cell(method, steps, successes)
+        c["grid"].update(num_demos=demos, demo_seed=demo_seed)
+        return c
+
+    a = cell("ddpm", 2400, 20, [False, False, True, False])
+    b = cell("trajfm", 2400, 20, [True, False, False, False])
+    c = cell("ddpm", 2400, 50, [True, True, True, False])
+    d = cell("ddpm", 4800, 50, [True, True, True, True])
+    for i, x in enumerate((a, b, c, d)):
+        (tmp_path / f"{i}.json").write_text(json.dumps(x))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path))
+    rows = {(r["method"], r["train_steps"], r["num_demos"]): r for r in summary["rows"]}
+    assert set(rows) == {("ddpm", 2400, 20), ("trajfm", 2400, 20), ("ddpm", 2400, 50), ("ddpm", 4800, 50)}
+    # trajfm - ddpm on 20 demos: (1 - 0, 0, 0 - 1, 0) -> 0; ddpm on 50 demos has no trajfm to pair with
+    assert rows[("ddpm", 2400, 20)]["trajfm_minus_this_success_pct"]["mean"] == pytest.approx(0)
+    assert "trajfm_minus_this_success_pct" not in rows[("ddpm", 2400, 50)]
+    assert [(p["a"], p["b"], p["num_demos"]) for p in summary["pairs"]] == [("trajfm", "ddpm", 20)]
+    # ddpm at its budgets, the larger first: 50/2400 - 20/2400 = (1, 1, 0, 0) -> +50,
+    # 50/4800 - 20/2400 = (1, 1, 0, 1) -> +75, 50/4800 - 50/2400 = (0, 0, 0, 1) -> +25
+    got = {(p["a"]["num_demos"], p["a"]["train_steps"], p["b"]["num_demos"], p["b"]["train_steps"]):
+           p["minus_this_success_pct"]["mean"] for p in summary["budget_pairs"]}  # fmt: skip
+    assert got == {(50, 2400, 20, 2400): pytest.approx(50), (50, 4800, 20, 2400): pytest.approx(75),
+                   (50, 4800, 50, 2400): pytest.approx(25)}  # fmt: skip
+    assert {p["method"] for p in summary["budget_pairs"]} == {"ddpm"}
+    text = (tmp_path / "report.md").read_text()
+    assert "| train steps | demos |" in text and "| assembly-v3 | ddpm | 2400 | 50 | 3.0 |" in text
+    assert "| assembly-v3 | 2400, 20 demos | trajfm | ddpm | +0 [" in text
+    assert "## Each method at two budgets" in text
+    assert "| assembly-v3 | ddpm | 4800, 50 demos | 2400, 20 demos | +75 [" in text
+    # a line of the budget curve never joins cells trained on other demos
+    lines = report._step_series(summary["rows"], "ddpm")
+    assert [(label, [r["train_steps"] for r in line]) for label, line, _ in lines] == [
+        ("ddpm, 20 demos", [2400]), ("ddpm, 50 demos", [2400, 4800])]  # fmt: skip
+    for png in ("success.png", "success_vs_steps.png", "train_loss.png"):
+        assert (tmp_path / png).stat().st_size > 1000
+    assert report._demos_label({"num_demos": 20, "demo_seed": 5}) == "20 (demo seed 5)"
+    assert report._demos_label({"num_demos": 0, "demo_seed": 0}) == "?"  # a cell that did not record it
+    # the same training on the same demos twice is still refused
+    (tmp_path / "again.json").write_text(json.dumps(c))
+    with pytest.raises(ValueError, match="method=ddpm steps=2400 seed=0 demos=50.*again.json"):
+        report.summarise(report.load_cells(tmp_path))
+
+
 def test_single_budget_report_draws_no_budget_curve(tmp_path):
     (tmp_path / "a.json").write_text(json.dumps(_fake_cell("trajfm", 800, [True, False], curve=False)))
     report.run(report.ReportConfig(results_dir=tmp_path))
@@ -449,3 +498,32 @@ def test_resuming_with_another_budget_is_refused(tmp_path):
     (tmp_path / f"{name}.json").write_text("[]")
     with pytest.raises(ValueError, match="not a cell result"):
         harness.run(cfg)
+
+
+def test_training_marker_is_trusted_only_when_whole(tmp_path, monkeypatch):
+    """A finished training is reused through its marker; a marker that does not parse (a write cut
+    short by an older version) means the training is done again, never a crash or a reused half."""
+    spec = harness.GRIDS["smoke"]
+    cell = harness.grid_cells(spec)[0]
+    runs = []
+
+    def fake_run(cmd, log):  # stands in for lerobot-train: a checkpoint and a log with one loss line
+        out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
+        (out / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text("INFO x step:1 smpl:8 loss:0.5\n")
+        runs.append(out)
+        return 1.5
+
+    monkeypatch.setattr(harness, "_run", fake_run)
+    checkpoint, record, _ = harness.train(spec, cell, tmp_path / "clouds", tmp_path, "cpu")
+    assert (record["reused"], record["seconds"], len(runs)) == (False, 1.5, 1)
+    done = checkpoint.parents[2] / "trajfm_train_done.json"
+    assert json.loads(done.read_text())["seconds"] == 1.5
+    assert [p.name for p in done.parent.iterdir() if p.name.startswith(".")] == []  # no temporary left
+    assert harness.train(spec, cell, tmp_path / "clouds", tmp_path, "cpu")[1]["reused"] is True
+    assert len(runs) == 1
+    done.write_text('{"seconds": 1.5, "comm')  # cut short
+    checkpoint, record, _ = harness.train(spec, cell, tmp_path / "clouds", tmp_path, "cpu")
+    assert (record["reused"], len(runs)) == (False, 2)
+    assert json.loads(done.read_text())["curve"] == [{"step": max(1, spec.steps // 20), "loss": 0.5}]

@@ -6,19 +6,20 @@ cell JSONs that ``lerobot-trajfm-experiment`` writes.
     lerobot-trajfm-experiment-report --results_dir=docs/results/budget_assembly-v3 \
         --include='[docs/results/metaworld_cpu_20eps,docs/results/metaworld_cpu_20eps_2400steps]'
 
-Per task, method and training budget (steps), pooled over training seeds: success rate with its Wilson 95% interval,
-mean episode reward with a bootstrap 95% interval, first-phase (S1) success where the task has
-phases (and graded progress where the cells carry it), and the paired difference to ``trajfm``
-(success, and S1 and progress where there are) and the ratio of mean rewards ``trajfm / this``
-(the comparison that survives MetaWorld v3's reward scale being not the paper's) on the same
-(training seed, evaluation seed) episodes at the same budget; below it, the same for every pair
-of methods. With more than one training seed, a
-row also gives each seed's success and a two-stage (seeds, then episodes) bootstrap interval, which
-carries the seed-to-seed variation that the pooled Wilson interval leaves out; the paired
-differences are then bootstrapped the same way. Every cell evaluates its last checkpoint, never the best of several
-evaluations. Writes ``report.md``, ``report.json`` and ``success.png`` into the results directory;
-where a task has cells at more than one budget, also ``success_vs_steps.png``, and where cells
-carry their training's loss curve, ``train_loss.png``.
+Per task, method and training budget (steps, and demos where cells trained on different sets),
+pooled over training seeds: success rate with its Wilson 95% interval, mean episode reward with a
+bootstrap 95% interval, first-phase (S1) success where the task has phases (and graded progress
+where the cells carry it), and the paired difference to ``trajfm`` (success, and S1 and progress
+where there are) and the ratio of mean rewards ``trajfm / this`` (the comparison that survives
+MetaWorld v3's reward scale being not the paper's) on the same (training seed, evaluation seed)
+episodes at the same budget; below it, the same for every pair of methods, and each method against
+itself at another budget (more demos or steps, or a later checkpoint). With more than one training
+seed, a row also gives each seed's success and a two-stage (seeds, then episodes) bootstrap
+interval, which carries the seed-to-seed variation that the pooled Wilson interval leaves out; the
+paired differences are then bootstrapped the same way. Every cell evaluates its last checkpoint,
+never the best of several evaluations. Writes ``report.md``, ``report.json`` and ``success.png``
+into the results directory; where a task has cells at more than one budget, also
+``success_vs_steps.png``, and where cells carry their training's loss curve, ``train_loss.png``.
 """
 
 from __future__ import annotations
@@ -68,11 +69,19 @@ def load_cells(results_dir: Path) -> list[dict]:
     return cells
 
 
-def _key(cell: dict) -> tuple[str, str, int, int]:
-    """(task, method, steps trained when evaluated, steps of the run): an intermediate checkpoint
-    (``--eval_checkpoints``) is a row of its own, apart from a run of that length."""
+def _demos(cell: dict) -> tuple[int, int]:
+    """(number of demos, demo seed) the cell trained on: cells on other demos are other data.
+    0 demos: a cell written before the harness recorded them (shown as "?")."""
+    return int(cell["grid"].get("num_demos", 0)), int(cell["grid"].get("demo_seed", 0))
+
+
+def _key(cell: dict) -> tuple[str, str, int, int, tuple[int, int]]:
+    """(task, method, steps trained when evaluated, steps of the run, demos): an intermediate checkpoint
+    (``--eval_checkpoints``) is a row of its own, apart from a run of that length, and so is a cell
+    trained on another set of demos (``--num_demos``, ``--demo_seed``)."""
     run_steps = int(cell["grid"]["steps"])
-    return cell["cell"]["task"], cell["cell"]["method"], int(cell["cell"].get("checkpoint") or run_steps), run_steps
+    steps = int(cell["cell"].get("checkpoint") or run_steps)
+    return cell["cell"]["task"], cell["cell"]["method"], steps, run_steps, _demos(cell)
 
 
 def _steps_label(row: dict) -> str:
@@ -80,21 +89,35 @@ def _steps_label(row: dict) -> str:
     return str(steps) if run == steps else f"{steps} of {run}"
 
 
+def _demos_label(row: dict) -> str:
+    count = str(row["num_demos"]) if row["num_demos"] else "?"
+    return count + (f" (demo seed {row['demo_seed']})" if row["demo_seed"] else "")
+
+
+def _budget_label(row: dict, demos: bool) -> str:
+    """The row's steps, with its demos where the report has several sets of demos."""
+    return _steps_label(row) + (f", {_demos_label(row)} demos" if demos else "")
+
+
+def _several_demo_sets(rows: list[dict]) -> bool:
+    return len({(r["num_demos"], r["demo_seed"]) for r in rows}) > 1
+
+
 def summarise(cells: list[dict]) -> dict:
-    groups: dict[tuple[str, str, int, int], list[dict]] = defaultdict(list)
+    groups: dict[tuple, list[dict]] = defaultdict(list)
     seen: dict[tuple, str] = {}
     for cell in cells:
         ident = (*_key(cell), cell["cell"]["seed"])
         if ident in seen:  # the same training evaluated twice would count its episodes twice
             raise ValueError(
                 f"two results for task={ident[0]} method={ident[1]} steps={ident[2]}"
-                f"{'' if ident[2] == ident[3] else f' (of {ident[3]})'} seed={ident[4]}: "
+                f"{'' if ident[2] == ident[3] else f' (of {ident[3]})'} seed={ident[5]} demos={ident[4][0]}: "
                 f"{seen[ident]} and {cell.get('_path', '?')}; keep one of them out of the report"
             )
         seen[ident] = cell.get("_path", "?")
         groups[_key(cell)].append(cell)
     rows = {}
-    for (task, method, steps, run_steps), members in sorted(groups.items()):
+    for (task, method, steps, run_steps, demos), members in sorted(groups.items()):
         episodes = [(c["cell"]["seed"], e) for c in members for e in c["episodes"]]
         n = len(episodes)
         k = sum(e["success"] for _, e in episodes)
@@ -109,6 +132,7 @@ def summarise(cells: list[dict]) -> dict:
             "distinct_eval_seeds": len({e["seed"] for _, e in episodes}),
             "train_steps": steps,
             "run_steps": run_steps,  # > train_steps: an intermediate checkpoint of a longer run
+            "num_demos": demos[0], "demo_seed": demos[1],
             "train_s": [c["wall_clock_s"].get("train_s") for c in members],
             "train_curves": {str(c["cell"]["seed"]): c["train_curve"] for c in members if c.get("train_curve")},
         }  # fmt: skip
@@ -127,31 +151,54 @@ def summarise(cells: list[dict]) -> dict:
             progress = [e["progress"] for _, e in episodes]
             row.update(progress_mean=sum(progress) / n, progress_ci=list(bootstrap_mean_interval(progress)))
         row["_by_episode"] = {(seed, e["seed"]): e for seed, e in episodes}
-        rows[(task, method, steps, run_steps)] = row
+        rows[(task, method, steps, run_steps, demos)] = row
     pairs = []
-    for (task, steps, run_steps), members in _by_budget(rows).items():
+    for (task, steps, run_steps, demos), members in _by_budget(rows).items():
         for i, a in enumerate(members):
             for b in members[i + 1:]:
                 compared = _compare(a, b)
                 if not compared:
                     continue
                 pairs.append({"task": task, "train_steps": steps, "run_steps": run_steps,
+                              "num_demos": demos[0], "demo_seed": demos[1],
                               "a": a["method"], "b": b["method"], **compared})  # fmt: skip
                 if a["method"] == REFERENCE:  # the main table's trajfm columns
                     b.update({f"trajfm_{name}": value for name, value in compared.items()})
+    budget_pairs = []
+    for (task, method), members in _by_method(rows).items():
+        for i, b in enumerate(members):
+            for a in members[i + 1:]:
+                compared = _compare(a, b)
+                if compared:
+                    budget_pairs.append({"task": task, "method": method, "a": _budget(a), "b": _budget(b), **compared})
     for row in rows.values():
         del row["_by_episode"]
-    return {"rows": list(rows.values()), "pairs": pairs}
+    return {"rows": list(rows.values()), "pairs": pairs, "budget_pairs": budget_pairs}
 
 
-def _by_budget(rows: dict) -> dict[tuple[str, int, int], list[dict]]:
-    """The rows of each (task, steps, run steps), ``trajfm`` first, then by method name."""
-    out: dict[tuple[str, int, int], list[dict]] = defaultdict(list)
-    for (task, method, steps, run_steps), row in sorted(rows.items()):
-        out[(task, steps, run_steps)].append(row)
+def _by_budget(rows: dict) -> dict[tuple, list[dict]]:
+    """The rows of each (task, steps, run steps, demos), ``trajfm`` first, then by method name."""
+    out: dict[tuple, list[dict]] = defaultdict(list)
+    for (task, method, steps, run_steps, demos), row in sorted(rows.items()):
+        out[(task, steps, run_steps, demos)].append(row)
     for members in out.values():
         members.sort(key=lambda r: (r["method"] != REFERENCE, r["method"]))
     return out
+
+
+def _budget(row: dict) -> dict:
+    return {k: row[k] for k in ("train_steps", "run_steps", "num_demos", "demo_seed")}
+
+
+def _by_method(rows: dict) -> dict[tuple[str, str], list[dict]]:
+    """The rows of each (task, method) from the smallest budget (demos, then steps) to the largest:
+    the same method trained on more demos or for longer, compared on the episodes both have."""
+    out: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for (task, method, steps, run_steps, demos), row in rows.items():
+        out[(task, method)].append(row)
+    for members in out.values():
+        members.sort(key=lambda r: (r["num_demos"], r["demo_seed"], r["train_steps"], r["run_steps"]))
+    return {k: v for k, v in sorted(out.items()) if len(v) > 1}
 
 
 def _compare(a: dict, b: dict) -> dict:
@@ -199,15 +246,33 @@ def format_pairs_markdown(summary: dict) -> str:
     pairs = summary.get("pairs", [])
     if not pairs:
         return ""
+    demos = _several_demo_sets(summary["rows"])
+    return _pairs_table(pairs, ["task", "train steps" + (", demos" if demos else ""), "a", "b"],
+                        lambda p: [p["task"], _budget_label(p, demos), p["a"], p["b"]])  # fmt: skip
+
+
+def format_budget_pairs_markdown(summary: dict) -> str:
+    """Each method against itself at another budget (more demos, more steps, or a later checkpoint
+    of one run) on the (training seed, evaluation seed) episodes both have: ``a - b`` with ``a`` the
+    larger budget. Empty where no method has two budgets that share episodes."""
+    pairs = summary.get("budget_pairs", [])
+    if not pairs:
+        return ""
+    demos = _several_demo_sets(summary["rows"])
+    return _pairs_table(pairs, ["task", "method", "a: budget", "b: budget"],
+                        lambda p: [p["task"], p["method"], _budget_label(p["a"], demos), _budget_label(p["b"], demos)])  # fmt: skip
+
+
+def _pairs_table(pairs: list[dict], head: list[str], first_cols) -> str:
     phases = any("minus_this_s1_pct" in p for p in pairs)
     graded = any("minus_this_progress_pct" in p for p in pairs)
-    head = ["task", "train steps", "a", "b", "a - b, success points [95%]"]
+    head = [*head, "a - b, success points [95%]"]
     head += ["a - b, S1 points [95%]"] if phases else []
     head += ["a - b, progress points [95%]"] if graded else []
     head += ["a / b, reward [95%]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for p in pairs:
-        cols = [p["task"], _steps_label(p), p["a"], p["b"], _diff(p.get("minus_this_success_pct"))]
+        cols = [*first_cols(p), _diff(p.get("minus_this_success_pct"))]
         if phases:
             cols.append(_diff(p.get("minus_this_s1_pct")))
         if graded:
@@ -219,13 +284,16 @@ def format_pairs_markdown(summary: dict) -> str:
 
 def format_markdown(summary: dict) -> str:
     """The report's table. The per-seed column appears when some row has several training seeds,
-    the S1 columns when some task has phases, the progress columns when some row has graded
-    progress (FR3: the episode's best, 0-1; shown x 100)."""
+    the demos column when rows trained on different sets of demos, the S1 columns when some task
+    has phases, the progress columns when some row has graded progress (FR3: the episode's best,
+    0-1; shown x 100)."""
     rows = summary["rows"]
+    demos = _several_demo_sets(rows)
     seeds = any(len(r["training_seeds"]) > 1 for r in rows)
     phases = any("s1_pct" in r for r in rows)
     graded = any("progress_mean" in r for r in rows)
-    head = ["task", "method", "train steps", "train min", "seeds", "episodes", "success % [95% Wilson]"]
+    head = ["task", "method", "train steps", *(["demos"] if demos else []), "train min", "seeds", "episodes",
+            "success % [95% Wilson]"]  # fmt: skip
     head += ["success % per seed [95% seeds + episodes bootstrap]"] if seeds else []
     head += ["S1 % [95%]"] if phases else []
     head += ["progress x 100 [95% bootstrap]"] if graded else []
@@ -235,7 +303,8 @@ def format_markdown(summary: dict) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         minutes = ", ".join("?" if t is None else f"{t / 60:.1f}" for t in r["train_s"])
-        cols = [r["task"], r["method"], _steps_label(r), minutes, str(len(r["training_seeds"])), str(r["episodes"]),
+        cols = [r["task"], r["method"], _steps_label(r), *([_demos_label(r)] if demos else []), minutes,
+                str(len(r["training_seeds"])), str(r["episodes"]),
                 f"{r['success_pct']:.0f} [{r['success_ci_pct'][0]:.0f}, {r['success_ci_pct'][1]:.0f}]"]  # fmt: skip
         if seeds:
             per_seed = ", ".join(f"{v:.0f}" for v in r["success_pct_by_seed"].values())
@@ -303,11 +372,12 @@ def plot_success(summary: dict, path: Path) -> Path:
     fig, axes = plt.subplots(1, len(panels), figsize=(max(4, 3.5 * len(panels)), 3.5), squeeze=False)
     for ax, (task, outcome) in zip(axes[0], panels, strict=True):
         mine = [r for r in rows if r["task"] == task]
-        budgets = len({(r["train_steps"], r["run_steps"]) for r in mine}) > 1
+        demos = _several_demo_sets(mine)
+        budgets = len({(r["train_steps"], r["run_steps"], r["num_demos"], r["demo_seed"]) for r in mine}) > 1
         x = range(len(mine))
         values = [r[f"{outcome}_pct"] for r in mine]
         ax.bar(x, values, yerr=_wilson_yerr(mine, outcome), capsize=3, color="tab:blue" if outcome == "success" else "tab:green")
-        labels = [f"{r['method']} @{_steps_label(r)}" if budgets else r["method"] for r in mine]
+        labels = [f"{r['method']} @{_budget_label(r, demos)}" if budgets else r["method"] for r in mine]
         ax.set_xticks(list(x), labels, rotation=45, ha="right", fontsize=8)
         ax.set_ylim(0, 100)
         ax.set_title(task if outcome == "success" else f"{task}: {_OUTCOME_LABEL[outcome]}", fontsize=9)
@@ -321,16 +391,20 @@ def _methods_and_colors(rows: list[dict]) -> dict[str, str]:
 
 
 def _step_series(rows: list[dict], method: str) -> list[tuple[str, list[dict], bool]]:
-    """A method's lines: its runs' last checkpoints across budgets, and for each run with
-    intermediate checkpoints those plus its last one (label, rows by steps, is a checkpoint curve)."""
-    mine = [r for r in rows if r["method"] == method]
+    """A method's lines, per set of demos (a line never joins cells trained on other demos): its
+    runs' last checkpoints across budgets, and for each run with intermediate checkpoints those plus
+    its last one (label, rows by steps, is a checkpoint curve)."""
+    demos = _several_demo_sets(rows)
     lines = []
-    finals = sorted((r for r in mine if r["run_steps"] == r["train_steps"]), key=lambda r: r["train_steps"])
-    if finals:
-        lines.append((method, finals, False))
-    for run_steps in sorted({r["run_steps"] for r in mine if r["run_steps"] != r["train_steps"]}):
-        curve = sorted((r for r in mine if r["run_steps"] == run_steps), key=lambda r: r["train_steps"])
-        lines.append((f"{method}, checkpoints of one {run_steps}-step run", curve, True))
+    for demo_set in sorted({(r["num_demos"], r["demo_seed"]) for r in rows if r["method"] == method}):
+        mine = [r for r in rows if r["method"] == method and (r["num_demos"], r["demo_seed"]) == demo_set]
+        name = f"{method}, {_demos_label(mine[0])} demos" if demos else method
+        finals = sorted((r for r in mine if r["run_steps"] == r["train_steps"]), key=lambda r: r["train_steps"])
+        if finals:
+            lines.append((name, finals, False))
+        for run_steps in sorted({r["run_steps"] for r in mine if r["run_steps"] != r["train_steps"]}):
+            curve = sorted((r for r in mine if r["run_steps"] == run_steps), key=lambda r: r["train_steps"])
+            lines.append((f"{name}, checkpoints of one {run_steps}-step run", curve, True))
     return lines
 
 
@@ -381,12 +455,14 @@ def plot_training_loss(summary: dict, path: Path) -> Path | None:
     if not rows:
         return None
     methods = list(_methods_and_colors(rows))
+    demos = _several_demo_sets(rows)
     fig, axes = plt.subplots(1, len(methods), figsize=(max(4.5, 4 * len(methods)), 3.4), squeeze=False)
     for ax, method in zip(axes[0], methods, strict=True):
-        for r in sorted((r for r in rows if r["method"] == method), key=lambda r: (r["task"], r["train_steps"])):
+        for r in sorted((r for r in rows if r["method"] == method),
+                        key=lambda r: (r["task"], r["num_demos"], r["demo_seed"], r["train_steps"])):  # fmt: skip
             for seed, curve in r["train_curves"].items():
                 ax.plot([c["step"] for c in curve], [c["loss"] for c in curve],
-                        label=f"{r['task']} {r['train_steps']} steps, seed {seed}")  # fmt: skip
+                        label=f"{r['task']} {_steps_label(r)} steps{f', {_demos_label(r)} demos' if demos else ''}, seed {seed}")  # fmt: skip
         losses = [c["loss"] for r in rows if r["method"] == method for curve in r["train_curves"].values() for c in curve]
         if min(losses, default=1.0) > 0:
             ax.set_yscale("log")
@@ -439,6 +515,11 @@ def run(cfg: ReportConfig) -> dict:
     if pairs:
         text += ("\n## Every pair of methods\n\nOn the (training seed, evaluation seed) episodes both have, "
                  "clustered by training seed.\n\n" + pairs + "\n")  # fmt: skip
+    budget_pairs = format_budget_pairs_markdown(summary)
+    if budget_pairs:
+        text += ("\n## Each method at two budgets\n\nThe larger budget (a) against the smaller (b), on the "
+                 "(training seed, evaluation seed) episodes both have, clustered by training seed.\n\n"
+                 + budget_pairs + "\n")  # fmt: skip
     (out / "report.md").write_text(text)
     (out / "report.json").write_text(json.dumps(summary, indent=2))
     if cfg.readme is not None:
