@@ -338,7 +338,7 @@ def _save(fig, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # legends placed outside the axes stay in the image
     plt.close(fig)
     return path
 
@@ -424,12 +424,14 @@ def plot_success_vs_steps(summary: dict, path: Path) -> Path | None:
     fig, axes = plt.subplots(1, len(panels), figsize=(max(4.5, 4.5 * len(panels)), 3.6), squeeze=False)
     for ax, (task, outcome) in zip(axes[0], panels, strict=True):
         mine = [r for r in rows if r["task"] == task]
+        demo_sets = sorted({(r["num_demos"], r["demo_seed"]) for r in mine})  # one marker each
         for i, (method, color) in enumerate(colors.items()):
             for label, line, is_curve in _step_series(mine, method):
                 x = [r["train_steps"] * (1 + 0.02 * (i - 1)) for r in line]  # small offsets: bars stay readable
                 y = [r[f"{outcome}_pct"] for r in line]
-                ax.errorbar(x, y, yerr=_wilson_yerr(line, outcome), marker="s" if is_curve else "o", capsize=3,
-                            color=color, linestyle="--" if is_curve else "-", label=label)  # fmt: skip
+                marker = "os^Dv"[demo_sets.index((line[0]["num_demos"], line[0]["demo_seed"])) % 5]
+                ax.errorbar(x, y, yerr=_wilson_yerr(line, outcome), marker=marker, capsize=3, color=color,
+                            linestyle="--" if is_curve else "-", label=label)  # fmt: skip
         ax.set_xscale("log")
         steps = sorted({r["train_steps"] for r in mine})
         ax.set_xticks(steps, [str(s) for s in steps])
@@ -438,7 +440,7 @@ def plot_success_vs_steps(summary: dict, path: Path) -> Path | None:
         ax.set_xlabel("training steps (solid: runs of that length; dashed: along one run)", fontsize=7)
         ax.set_ylabel(f"{'S1' if outcome == 's1' else 'success'} % (Wilson 95%)")
         ax.set_title(task if outcome == "success" else f"{task}: {_OUTCOME_LABEL[outcome]}", fontsize=9)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2)  # below: never over a point
     return _save(fig, path)
 
 
