@@ -351,6 +351,10 @@ def test_intermediate_checkpoints_are_rows_of_their_own(tmp_path):
     assert rows[("ddpm", 800, 800)]["trajfm_minus_this_success_pct"]["mean"] == pytest.approx(-50)
     assert rows[("trajfm", 800, 2400)]["successes"] == 0 and rows[("trajfm", 800, 800)]["successes"] == 1
     assert "| assembly-v3 | trajfm | 800 of 2400 | 0.3 |" in (out / "report.md").read_text()
+    # across budgets: step 800 of the run is paired with its end, never with the other 800-step run
+    got = {(p["method"], p["a"]["train_steps"], p["a"]["run_steps"], p["b"]["train_steps"], p["b"]["run_steps"])
+           for p in summary["budget_pairs"]}  # fmt: skip
+    assert got == {("trajfm", 2400, 2400, 800, 800), ("trajfm", 2400, 2400, 800, 2400)}
     lines = report._step_series([r for r in summary["rows"] if r["task"] == "assembly-v3"], "trajfm")
     assert [(label, [r["train_steps"] for r in line], curve) for label, line, curve in lines] == [
         ("trajfm", [800, 2400], False), ("trajfm, checkpoints of one 2400-step run", [800, 2400], True)]  # fmt: skip

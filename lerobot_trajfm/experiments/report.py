@@ -168,6 +168,8 @@ def summarise(cells: list[dict]) -> dict:
     for (task, method), members in _by_method(rows).items():
         for i, b in enumerate(members):
             for a in members[i + 1:]:
+                if (a["num_demos"], a["demo_seed"], a["train_steps"]) == (b["num_demos"], b["demo_seed"], b["train_steps"]):
+                    continue  # a run of N steps and step N of a longer run: neither is the larger budget
                 compared = _compare(a, b)
                 if compared:
                     budget_pairs.append({"task": task, "method": method, "a": _budget(a), "b": _budget(b), **compared})
