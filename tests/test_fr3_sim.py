@@ -252,7 +252,8 @@ def run_cli(name: str, *args: str, cwd: Path, timeout: int = 600) -> str:
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fr3_cli")
-    run_cli("lerobot-trajfm-record-fr3-kitchen", "--num_episodes=1", f"--root={tmp / 'rgbd'}", "--seed=0", cwd=tmp)
+    run_cli("lerobot-trajfm-record-fr3-kitchen", "--num_episodes=1", f"--root={tmp / 'rgbd'}", "--seed=0",
+            "--num_workers=1", cwd=tmp)  # fmt: skip
     meta = json.loads((tmp / "rgbd" / "meta" / "trajfm_recording.json").read_text())
     assert [e["seed"] for e in meta["kept"]] == [0]
     run_cli("lerobot-trajfm-build-point-clouds", f"--root={tmp / 'rgbd'}", f"--output_root={tmp / 'pc'}", "--num_points=64",
@@ -265,8 +266,9 @@ def checkpoint(tmp_path_factory):
 
 
 def test_same_seed_gives_byte_identical_recorded_demos(checkpoint):
-    """Recording seed 0 again gives the same dataset, file for file and byte for byte: videos,
-    metadata, stats, episode index. Two exceptions, neither of them data: the recording summary
+    """Recording seed 0 again, this time with two worker processes simulating episodes (the first
+    recording simulated in its own process), gives the same dataset, file for file and byte for
+    byte: videos, metadata, stats, episode index. Two exceptions, neither of them data: the recording summary
     names its --root, and the frame parquet's footer carries Hugging Face datasets' random
     ``fingerprint``; that file must have identical columns and schema, and identical footer
     metadata once the fingerprint is blanked."""
@@ -275,7 +277,9 @@ def test_same_seed_gives_byte_identical_recorded_demos(checkpoint):
     import pyarrow.parquet as pq
 
     tmp, _ = checkpoint
-    run_cli("lerobot-trajfm-record-fr3-kitchen", "--num_episodes=1", f"--root={tmp / 'rgbd_again'}", "--seed=0", cwd=tmp)
+    log = run_cli("lerobot-trajfm-record-fr3-kitchen", "--num_episodes=1", f"--root={tmp / 'rgbd_again'}", "--seed=0",
+                  "--num_workers=2", cwd=tmp)  # fmt: skip
+    assert "in 2 worker processes" in log
     a, b = tmp / "rgbd", tmp / "rgbd_again"
     files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
@@ -291,6 +295,30 @@ def test_same_seed_gives_byte_identical_recorded_demos(checkpoint):
             assert blank[0] == blank[1], rel
             continue
         assert da == db, f"{rel} differs between two recordings of seed 0"
+
+
+def test_worker_processes_give_the_episodes_in_seed_order():
+    """The recorder's worker pool returns each seed's episode, in seed order, identical frame for
+    frame to simulating them one after another in one scene (short, failing episodes: what is
+    checked is the order and the frames, not the expert)."""
+    from lerobot_trajfm.robots.dataset_format import dataset_features
+    from lerobot_trajfm.sim.record_fr3_kitchen import FR3_KITCHEN, RecordFR3KitchenConfig, recorded_episodes
+
+    features = dataset_features(FR3_KITCHEN, 96, 128, video=True, eye_in_hand_frame="base")
+    runs = {}
+    for workers in (1, 2):
+        cfg = RecordFR3KitchenConfig(root=Path("unused"), seed=7, max_episode_steps=3, num_workers=workers)
+        with recorded_episodes(cfg, features, max_attempts=5) as episodes:
+            runs[workers] = list(episodes)
+    assert [r["seed"] for _, r in runs[2]] == [r["seed"] for _, r in runs[1]] == [7, 8, 9, 10, 11]
+    for (frames_a, result_a), (frames_b, result_b) in zip(runs[1], runs[2], strict=True):
+        assert result_a == result_b and len(frames_a) == len(frames_b) == 3
+        for fa, fb in zip(frames_a, frames_b):
+            assert fa.keys() == fb.keys()
+            for key in fa:
+                assert np.array_equal(np.asarray(fa[key]), np.asarray(fb[key])), (result_a["seed"], key)
+    # different seeds are different episodes (the comparison above can fail)
+    assert not np.array_equal(runs[2][0][0][0]["observation.state"], runs[2][1][0][0]["observation.state"])
 
 
 def test_vector_env_info_when_only_some_episodes_passed_s1():

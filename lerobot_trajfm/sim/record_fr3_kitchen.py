@@ -16,13 +16,24 @@ Episode attempt ``i`` is reset with seed ``seed + i``; only successful episodes 
 are kept, dropped seeds are reported in ``meta/trajfm_recording.json``. Deterministic for a
 seed; written atomically (``atomic_dataset_dir``), never over an existing dataset unless
 ``--overwrite=true``.
+
+Simulating and rendering an episode is most of the cost (about 70% on a 2-core CPU machine),
+so ``--num_workers`` processes (default: the visible cores, at most 4) each run episodes in
+their own MuJoCo scene while this process writes them, in seed order, to the dataset. Every
+episode depends on its seed alone, so the dataset is the same, byte for byte, for any number
+of workers (``tests/test_fr3_sim.py``); ``--num_workers=1`` simulates in this process.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
+import multiprocessing
+import os
+from collections import deque
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -54,11 +65,16 @@ class RecordFR3KitchenConfig:
     max_attempts: int | None = None  # default 2 * num_episodes + 5
     max_episode_steps: int = MAX_STEPS
     overwrite: bool = False
+    # processes that simulate and render episodes (None: the visible cores, at most 4; 1: in
+    # this process). The dataset does not depend on it.
+    num_workers: int | None = None
 
     def __post_init__(self):
         check_task(self.task)
         if self.num_episodes < 1:
             raise ValueError(f"--num_episodes must be >= 1, got {self.num_episodes}")
+        if self.num_workers is not None and self.num_workers < 1:
+            raise ValueError(f"--num_workers must be >= 1 (or unset: the visible cores), got {self.num_workers}")
 
 
 def frame_from_sim(sim: FR3KitchenSim, action: np.ndarray, features: dict) -> dict:
@@ -85,6 +101,60 @@ def run_recorded_episode(sim: FR3KitchenSim, seed: int, features: dict) -> tuple
     return frames, {"seed": seed, "length": len(frames), "success": sim.success, "s1": sim.s1, "s1_step": sim.s1_step}
 
 
+# One simulation per worker process, made on its first episode (an error there reaches the
+# caller through the task's result; a Pool initializer that raises would be respawned forever).
+_WORKER_SIM: FR3KitchenSim | None = None
+
+
+def _record_in_worker(task: str, height: int, width: int, max_steps: int, seed: int, features: dict):
+    global _WORKER_SIM
+    if _WORKER_SIM is None:
+        _WORKER_SIM = FR3KitchenSim(task, image_height=height, image_width=width, max_steps=max_steps)
+    return run_recorded_episode(_WORKER_SIM, seed, features)
+
+
+def _num_workers(cfg: RecordFR3KitchenConfig, max_attempts: int) -> int:
+    if cfg.num_workers is not None:
+        return min(cfg.num_workers, max_attempts)
+    return max(1, min(len(os.sched_getaffinity(0)), 4, max_attempts))
+
+
+@contextlib.contextmanager
+def recorded_episodes(
+    cfg: RecordFR3KitchenConfig, features: dict, max_attempts: int
+) -> Iterator[Iterator[tuple[list[dict], dict]]]:
+    """The episodes of seeds ``cfg.seed, cfg.seed + 1, ...`` in seed order, as (frames, result),
+    simulated by ``_num_workers`` processes at most ``2 * workers`` episodes ahead of the reader
+    (an episode's frames are ~50 MB). Leaving the context stops the workers."""
+    seeds = range(cfg.seed, cfg.seed + max_attempts)
+    workers = _num_workers(cfg, max_attempts)
+    if workers == 1:
+        sim = FR3KitchenSim(
+            cfg.task, image_height=cfg.image_height, image_width=cfg.image_width, max_steps=cfg.max_episode_steps
+        )
+        try:
+            yield (run_recorded_episode(sim, seed, features) for seed in seeds)
+        finally:
+            sim.close()
+        return
+    logger.info("Simulating episodes in %d worker processes", workers)
+    # spawn, not fork: a forked child would inherit this process's GL and thread state
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:  # exit terminates the workers
+
+        def ordered() -> Iterator[tuple[list[dict], dict]]:
+            args = (cfg.task, cfg.image_height, cfg.image_width, cfg.max_episode_steps)
+            todo = iter(seeds)
+            pending: deque = deque()
+            while True:
+                while len(pending) < 2 * workers and (seed := next(todo, None)) is not None:
+                    pending.append(pool.apply_async(_record_in_worker, (*args, seed, features)))
+                if not pending:
+                    return
+                yield pending.popleft().get()
+
+        yield ordered()
+
+
 def record(cfg: RecordFR3KitchenConfig) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -93,43 +163,39 @@ def record(cfg: RecordFR3KitchenConfig) -> Path:
     root = Path(cfg.root)
     max_attempts = cfg.max_attempts or 2 * cfg.num_episodes + 5
     features = dataset_features(FR3_KITCHEN, cfg.image_height, cfg.image_width, video=True, eye_in_hand_frame="base")
-    summary: dict = {"config": {**asdict(cfg), "root": str(root)}, "task": TASKS[cfg.task], "kept": [], "dropped_seeds": []}
-    sim = FR3KitchenSim(cfg.task, image_height=cfg.image_height, image_width=cfg.image_width, max_steps=cfg.max_episode_steps)
-    try:
-        with atomic_dataset_dir(root, overwrite=cfg.overwrite) as partial:
-            dataset = LeRobotDataset.create(
-                repo_id=cfg.repo_id or f"local/fr3_kitchen_{cfg.task}",
-                fps=FR3_KITCHEN.fps,
-                features=features,
-                root=partial,
-                robot_type=FR3_KITCHEN.name,
-                use_videos=True,
+    # the summary's config leaves out num_workers: the dataset does not depend on it
+    config = {k: v for k, v in asdict(cfg).items() if k != "num_workers"}
+    summary: dict = {"config": {**config, "root": str(root)}, "task": TASKS[cfg.task], "kept": [], "dropped_seeds": []}
+    with atomic_dataset_dir(root, overwrite=cfg.overwrite) as partial, recorded_episodes(cfg, features, max_attempts) as episodes:
+        dataset = LeRobotDataset.create(
+            repo_id=cfg.repo_id or f"local/fr3_kitchen_{cfg.task}",
+            fps=FR3_KITCHEN.fps,
+            features=features,
+            root=partial,
+            robot_type=FR3_KITCHEN.name,
+            use_videos=True,
+        )
+        bar = tqdm(total=cfg.num_episodes, desc=f"Recording {cfg.task}", unit="episode")
+        for frames, result in episodes:
+            if not result["success"]:
+                summary["dropped_seeds"].append(result["seed"])
+                bar.set_postfix(dropped=len(summary["dropped_seeds"]))
+                continue
+            for frame in frames:
+                dataset.add_frame(frame)
+            dataset.save_episode()
+            summary["kept"].append(result)
+            bar.update(1)
+            if len(summary["kept"]) == cfg.num_episodes:
+                break
+        bar.close()
+        if len(summary["kept"]) < cfg.num_episodes:
+            raise RuntimeError(
+                f"{cfg.task}: only {len(summary['kept'])} of {cfg.num_episodes} expert episodes succeeded in "
+                f"{max_attempts} attempts; raise --max_attempts"
             )
-            bar = tqdm(total=cfg.num_episodes, desc=f"Recording {cfg.task}", unit="episode")
-            for attempt in range(max_attempts):
-                if len(summary["kept"]) == cfg.num_episodes:
-                    break
-                seed = cfg.seed + attempt
-                frames, result = run_recorded_episode(sim, seed, features)
-                if not result["success"]:
-                    summary["dropped_seeds"].append(seed)
-                    bar.set_postfix(dropped=len(summary["dropped_seeds"]))
-                    continue
-                for frame in frames:
-                    dataset.add_frame(frame)
-                dataset.save_episode()
-                summary["kept"].append(result)
-                bar.update(1)
-            bar.close()
-            if len(summary["kept"]) < cfg.num_episodes:
-                raise RuntimeError(
-                    f"{cfg.task}: only {len(summary['kept'])} of {cfg.num_episodes} expert episodes succeeded in "
-                    f"{max_attempts} attempts; raise --max_attempts"
-                )
-            dataset.finalize()
-            (partial / "meta" / "trajfm_recording.json").write_text(json.dumps(summary, indent=2))
-    finally:
-        sim.close()
+        dataset.finalize()
+        (partial / "meta" / "trajfm_recording.json").write_text(json.dumps(summary, indent=2))
     logger.info("Wrote %d episodes to %s (dropped seeds %s)", len(summary["kept"]), root, summary["dropped_seeds"])
     return root
 
