@@ -9,6 +9,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from lerobot_trajfm.experiments import harness, report
@@ -238,15 +240,26 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
         assert cell["demo_seeds"] == [0, 1] and held["min_distance_to_a_demo"] > 0
         curve = cell["train_curve"]  # 4 steps logged every step
         assert [r["step"] for r in curve] == [1, 2, 3, 4] and all(r["loss"] > 0 for r in curve)
-    # both cells trained on the same demos: one fingerprint, of both tables; it changes with the data
-    assert len(prints) == 1 and dict(next(iter(prints))).keys() == {"demos_rgbd", "demos_pointclouds"}
+    # both cells trained on the same demos: one fingerprint, of both tables; it changes with the
+    # data, and not with the file's metadata (the HF writer's random fingerprint: a re-recording)
+    assert len(prints) == 1
+    assert dict(next(iter(prints))).keys() == {"demos_rgbd", "demos_pointclouds", "fingerprint_of"}
     data = next((work / "data").iterdir())  # the one task's demos
     before = harness.data_fingerprint(data)
-    table = next((data / "demos_pointclouds" / "data").rglob("*.parquet"))
-    saved = table.read_bytes()
-    table.write_bytes(saved + b"x")
+    path = next((data / "demos_pointclouds" / "data").rglob("*.parquet"))
+    saved = path.read_bytes()
+    original = pq.read_table(path)
+    assert b'"fingerprint": "' in original.schema.metadata[b"huggingface"]
+    hf = original.schema.metadata[b"huggingface"].replace(b'"fingerprint": "', b'"fingerprint": "f00d')
+    pq.write_table(original.replace_schema_metadata({**original.schema.metadata, b"huggingface": hf}), path)
+    assert path.read_bytes() != saved and harness.data_fingerprint(data) == before
+    column = original.column_names.index("observation.state")
+    field = original.schema.field(column)
+    state = pa.array([[v + 1e-3 for v in row] for row in original["observation.state"].to_pylist()], field.type)
+    pq.write_table(original.set_column(column, field, state), path)
     assert harness.data_fingerprint(data)["demos_pointclouds"] != before["demos_pointclouds"]
-    table.write_bytes(saved)
+    assert harness.data_fingerprint(data)["demos_rgbd"] == before["demos_rgbd"]
+    path.write_bytes(saved)
     # an interrupted cell (no JSON) is redone, a finished one is skipped; the redone cell reuses the
     # finished training and still reports that training's own wall-clock and curve
     first = json.loads((results / f"{next(iter(status))}.json").read_text())

@@ -438,14 +438,27 @@ def _versions() -> dict:
 def data_fingerprint(data: Path) -> dict[str, str]:
     """sha256 of the frame tables (``data/**/*.parquet``: states, actions, depth, clouds) of the
     demos and of their clouds, so that cells run on other machines or days can be checked to have
-    trained on the same demos (the recorders are seeded; videos are left out, as encoders may differ)."""
+    trained on the same demos (the recorders are seeded; videos are left out, as encoders may differ).
+
+    What is hashed is each table's content (its columns and their types, in Arrow's IPC format),
+    not the file's bytes: the Hugging Face writer stamps a random ``fingerprint`` into every
+    parquet file's metadata, so two recordings of the same seeds differ in bytes but not in
+    content. (Cells written before 2026-12-17 hashed the bytes; ``fingerprint_of`` says which.)"""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     out = {}
     for name in ("demos_rgbd", "demos_pointclouds"):
         digest = hashlib.sha256()
         for path in sorted((data / name / "data").rglob("*.parquet")):
             digest.update(path.relative_to(data / name).as_posix().encode())
-            digest.update(path.read_bytes())
+            parquet = pq.ParquetFile(path)
+            schema = parquet.schema_arrow.remove_metadata()
+            digest.update(schema.serialize())
+            for batch in parquet.iter_batches(batch_size=256):
+                digest.update(pa.RecordBatch.from_arrays(batch.columns, schema=schema).serialize())
         out[name] = digest.hexdigest()[:16]
+    out["fingerprint_of"] = "table content"
     return out
 
 
