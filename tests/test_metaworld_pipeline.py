@@ -48,7 +48,7 @@ def demos(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def clouds(demos, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("mw_pc") / "clouds"
-    build_point_clouds(BuildPointCloudsConfig(root=demos, output_root=out, num_points=128, **CROP))
+    build_point_clouds(BuildPointCloudsConfig(root=demos, output_root=out, num_points=128, num_workers=1, **CROP))
     return out
 
 
@@ -198,6 +198,30 @@ def test_builder_writes_clouds_with_their_recipe_and_leaves_the_source_alone(dem
     assert tree_digest(clouds) == digest
     with pytest.raises(ValueError, match="source dataset"):
         build_point_clouds(BuildPointCloudsConfig(root=demos, output_root=demos, overwrite=True))
+
+
+def test_builder_worker_processes_give_the_same_dataset(demos, clouds, tmp_path, caplog):
+    """Two worker processes, each building whole episodes, give the one-process build's dataset:
+    every file the same, parquet tables by content (the HF writer stamps a random id into each)."""
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "clouds_two_workers"
+    with caplog.at_level("INFO", logger="lerobot_trajfm"):
+        build_point_clouds(BuildPointCloudsConfig(root=demos, output_root=out, num_points=128, num_workers=2, **CROP))
+    assert "in 2 worker processes" in caplog.text
+
+    def content(root: Path) -> dict:
+        files = {}
+        for path in sorted(p for p in root.rglob("*") if p.is_file()):
+            rel = path.relative_to(root)
+            files[rel] = pq.read_table(path).replace_schema_metadata(None) if path.suffix == ".parquet" else path.read_bytes()
+        return files
+
+    a, b = content(clouds), content(out)
+    assert a.keys() == b.keys() and len(a) >= 4
+    for rel in a:
+        assert a[rel].equals(b[rel]) if rel.suffix == ".parquet" else a[rel] == b[rel], rel
+    assert load_local_dataset(out).num_episodes == 2
 
 
 def test_column_cache_gives_lerobots_items_on_rgbd_and_cloud_datasets(demos, clouds, monkeypatch):

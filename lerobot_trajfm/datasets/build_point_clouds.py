@@ -16,11 +16,21 @@ written to a hidden sibling directory and moved into place only when complete.
 A frame whose crop is empty holds the camera's previous cloud of the same episode, exactly as
 the deployed pre-processor does (``RGBDToPointCloudStep.on_empty``); the count is logged. An
 episode whose first frame is empty is an error naming the episode and frame.
+
+Episodes are independent (a cloud depends on its frame, and a held cloud on its episode), so
+``--num_workers`` processes (default: the visible cores, at most 4) build whole episodes, each
+from its own reader of the source, while this process writes them in episode order: the output
+is the same for any number of workers; ``--num_workers=1`` builds in this process.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import multiprocessing
+import os
+from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,6 +72,13 @@ class BuildPointCloudsConfig:
     use_rgb: bool = True
     seed: int = 0
     overwrite: bool = False  # replace an existing output dataset (never the source)
+    # processes that build episodes (None: the visible cores, at most 4; 1: in this process).
+    # The output does not depend on it.
+    num_workers: int | None = None
+
+    def __post_init__(self):
+        if self.num_workers is not None and self.num_workers < 1:
+            raise ValueError(f"--num_workers must be >= 1 (or unset: the visible cores), got {self.num_workers}")
 
 
 def build_step(features: dict, cameras: list[str], spec: PointCloudSpec) -> RGBDToPointCloudStep:
@@ -77,6 +94,83 @@ def frame_observation(frame: dict, cameras: list[str], features: dict) -> dict:
             if key in frame:
                 observation[key] = frame[key]
     return observation
+
+
+def episode_rows(
+    source, step: RGBDToPointCloudStep, cameras: list[str], copied: dict, start: int, stop: int, root
+) -> list[dict]:
+    """The output rows of the source frames ``start:stop`` (one episode): its copied features and
+    its clouds, built by ``step`` from a fresh episode state (held clouds are per episode)."""
+    step.reset()
+    features = source.meta.features
+    rows = []
+    for index in range(start, stop):
+        frame = source[index]
+        try:
+            clouds = step.observation(frame_observation(frame, cameras, features))
+        except PointCloudError as error:
+            raise PointCloudError(
+                f"{root}: episode {int(frame['episode_index'])}, frame {int(frame['frame_index'])}: {error}"
+            ) from None
+        row = {key: _numpy(frame[key], copied[key]) for key in copied}
+        row.update({k: v.numpy() for k, v in clouds.items() if k.startswith("observation.point_cloud.")})
+        row["task"] = frame["task"]
+        rows.append(row)
+    return rows
+
+
+# A worker's reader of the source and its own processor step, made on its first episode (an
+# error there reaches the caller through the task's result).
+_WORKER: dict = {}
+
+
+def _rows_in_worker(root: str, repo_id: str, step_config: dict, cameras: list[str], copied: dict, start: int, stop: int):
+    if not _WORKER:
+        torch.set_num_threads(1)  # one process per core
+        _WORKER["source"] = load_local_dataset(Path(root), repo_id)
+        _WORKER["step"] = RGBDToPointCloudStep(**step_config)
+    step = _WORKER["step"]
+    held = dict(step.held_frames)
+    rows = episode_rows(_WORKER["source"], step, cameras, copied, start, stop, root)
+    return rows, {camera: count - held.get(camera, 0) for camera, count in step.held_frames.items()}
+
+
+def _episode_ranges(source) -> list[tuple[int, int]]:
+    episodes = source.meta.episodes
+    return [(int(a), int(b)) for a, b in zip(episodes["dataset_from_index"], episodes["dataset_to_index"], strict=True)]
+
+
+@contextlib.contextmanager
+def built_episodes(
+    cfg: BuildPointCloudsConfig, source, step: RGBDToPointCloudStep, cameras: list[str], copied: dict
+) -> Iterator[Iterator[list[dict]]]:
+    """Every episode's rows, in episode order, built by ``cfg.num_workers`` processes at most two
+    episodes per worker ahead of the reader; ``step.held_frames`` counts the held frames of all of
+    them. Leaving the context stops the workers."""
+    ranges = _episode_ranges(source)
+    workers = cfg.num_workers or max(1, min(len(os.sched_getaffinity(0)), 4))
+    workers = min(workers, len(ranges))
+    if workers <= 1:
+        yield (episode_rows(source, step, cameras, copied, a, b, cfg.root) for a, b in ranges)
+        return
+    logger.info("Building episodes in %d worker processes", workers)
+    args = (str(cfg.root), source.repo_id, step.get_config(), cameras, copied)
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:  # exit terminates the workers
+
+        def ordered() -> Iterator[list[dict]]:
+            todo = iter(ranges)
+            pending: deque = deque()
+            while True:
+                while len(pending) < 2 * workers and (span := next(todo, None)) is not None:
+                    pending.append(pool.apply_async(_rows_in_worker, (*args, *span)))
+                if not pending:
+                    return
+                rows, held = pending.popleft().get()
+                for camera, count in held.items():
+                    step.held_frames[camera] = step.held_frames.get(camera, 0) + count
+                yield rows
+
+        yield ordered()
 
 
 def build_point_clouds(cfg: BuildPointCloudsConfig) -> Path:
@@ -124,25 +218,14 @@ def build_point_clouds(cfg: BuildPointCloudsConfig) -> Path:
             robot_type=source.meta.robot_type,
             use_videos=False,
         )
-        episode = None
-        for index in tqdm(range(len(source)), desc="Building point clouds", unit="frame"):
-            frame = source[index]
-            frame_episode = int(frame["episode_index"])
-            if frame_episode != episode:
-                if episode is not None:
-                    out.save_episode()
-                step.reset()  # empty frames hold a cloud of their own episode only, as at deployment
-            episode = frame_episode
-            try:
-                clouds = step.observation(frame_observation(frame, cameras, features))
-            except PointCloudError as error:
-                raise PointCloudError(f"{cfg.root}: episode {frame_episode}, frame {int(frame['frame_index'])}: {error}") from None
-            row = {key: _numpy(frame[key], copied[key]) for key in copied}
-            row.update({k: v.numpy() for k, v in clouds.items() if k.startswith("observation.point_cloud.")})
-            row["task"] = frame["task"]
-            out.add_frame(row)
-        if episode is not None:
-            out.save_episode()
+        bar = tqdm(total=len(source), desc="Building point clouds", unit="frame")
+        with built_episodes(cfg, source, step, cameras, copied) as episodes:
+            for rows in episodes:
+                for row in rows:
+                    out.add_frame(row)
+                out.save_episode()
+                bar.update(len(rows))
+        bar.close()
         out.finalize()
     for camera, count in step.held_frames.items():
         logger.warning(
