@@ -13,7 +13,9 @@ Measures, on this machine (single-threaded: run it with OMP_NUM_THREADS=1):
   lerobot_trajfm.sim.evaluate_expert`` runs).
 - ``record`` (``--record_episodes=N``): ``lerobot-trajfm-record-fr3-kitchen`` writing N
   successful demos to a temporary directory (video encoding included), wall clock; the
-  budget for 50 demos is <= 25 min.
+  budget for 50 demos is <= 25 min. ``--record_workers='[1,2]'`` times the recording once per
+  worker count (``--num_workers`` of the recorder; unset: its default), back to back, and checks
+  that the recordings are the same dataset (frame tables by content).
 
 Prints the numbers and writes them as JSON to ``--output``.
 """
@@ -41,6 +43,7 @@ class BenchmarkFR3SimConfig:
     seed: int = 0
     steps: int = EPISODE_STEPS
     record_episodes: int = 0  # > 0: also time recording this many demos
+    record_workers: list[int] | None = None  # recorder --num_workers to time, one recording each
     output: Path | None = Path("docs/benchmark_fr3_sim.json")
 
 
@@ -84,11 +87,15 @@ def time_episode(seed: int, steps: int, render: bool) -> dict:
     return out
 
 
-def time_recording(episodes: int, seed: int) -> dict:
+def time_recording(episodes: int, seed: int, workers: int | None = None) -> dict:
+    from lerobot_trajfm.experiments.harness import data_fingerprint
+
     with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp) / "fr3_kitchen_rgbd"
+        root = Path(tmp) / "demos_rgbd"  # the layout data_fingerprint reads
         cmd = [str(Path(sys.executable).parent / "lerobot-trajfm-record-fr3-kitchen"), f"--num_episodes={episodes}",
                f"--root={root}", f"--seed={seed}"]  # fmt: skip
+        if workers is not None:
+            cmd.append(f"--num_workers={workers}")
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(Path(tmp) / "home")}
         t = time.perf_counter()
         result = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -97,8 +104,11 @@ def time_recording(episodes: int, seed: int) -> dict:
             raise RuntimeError(result.stderr[-3000:])
         meta = json.loads((root / "meta" / "trajfm_recording.json").read_text())
         frames = sum(e["length"] for e in meta["kept"])
-    return {"episodes": episodes, "frames": frames, "dropped_seeds": meta["dropped_seeds"], "wall_clock_s": round(wall, 1),
-            "s_per_episode": round(wall / episodes, 2), "command": " ".join(["lerobot-trajfm-record-fr3-kitchen", *cmd[1:]])}  # fmt: skip
+        (Path(tmp) / "demos_pointclouds" / "data").mkdir(parents=True)
+        tables = data_fingerprint(Path(tmp))["demos_rgbd"]
+    return {"episodes": episodes, "workers": workers, "frames": frames, "dropped_seeds": meta["dropped_seeds"],
+            "wall_clock_s": round(wall, 1), "s_per_episode": round(wall / episodes, 2), "tables_fingerprint": tables,
+            "command": " ".join(["lerobot-trajfm-record-fr3-kitchen", *cmd[1:]])}  # fmt: skip
 
 
 def main() -> None:
@@ -115,9 +125,15 @@ def main() -> None:
     report["sim_only"] = time_episode(cfg.seed, cfg.steps, render=False)
     print(f"episode ({cfg.steps} steps, no rendering): {report['sim_only']['total_s']:.1f} s")
     if cfg.record_episodes > 0:
-        report["record"] = time_recording(cfg.record_episodes, cfg.seed)
-        print(f"recording {cfg.record_episodes} demos: {report['record']['wall_clock_s']:.0f} s "
-              f"({report['record']['s_per_episode']:.1f} s per demo)")  # fmt: skip
+        runs = [time_recording(cfg.record_episodes, cfg.seed, w) for w in (cfg.record_workers or [None])]
+        for run in runs:
+            print(f"recording {cfg.record_episodes} demos, workers {run['workers'] or 'default'}: {run['wall_clock_s']:.0f} s "
+                  f"({run['s_per_episode']:.1f} s per demo)")  # fmt: skip
+        report["record"] = min(runs, key=lambda r: r["wall_clock_s"])
+        if len(runs) > 1:
+            report["record_by_workers"] = runs
+            report["record_same_dataset"] = len({r["tables_fingerprint"] for r in runs}) == 1
+            print(f"same dataset for every worker count: {report['record_same_dataset']}")
     report["within_budget"] = {"episode": report["episode"]["total_s"] <= 30.0}
     if "record" in report:
         projected = report["record"]["s_per_episode"] * 50 / 60
