@@ -27,9 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import multiprocessing
-import os
-from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +37,7 @@ import torch
 from tqdm import tqdm
 
 from ..geometry.pointcloud import PointCloudError, PointCloudSpec
+from ..workers import default_workers, ordered_results
 from .io import atomic_dataset_dir, load_local_dataset
 from ..processors.rgbd_to_point_cloud import (
     DEPTH_KEY,
@@ -148,29 +146,21 @@ def built_episodes(
     episodes per worker ahead of the reader; ``step.held_frames`` counts the held frames of all of
     them. Leaving the context stops the workers."""
     ranges = _episode_ranges(source)
-    workers = cfg.num_workers or max(1, min(len(os.sched_getaffinity(0)), 4))
-    workers = min(workers, len(ranges))
+    workers = min(cfg.num_workers or default_workers(), len(ranges))
     if workers <= 1:
         yield (episode_rows(source, step, cameras, copied, a, b, cfg.root) for a, b in ranges)
         return
     logger.info("Building episodes in %d worker processes", workers)
     args = (str(cfg.root), source.repo_id, step.get_config(), cameras, copied)
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:  # exit terminates the workers
+    with ordered_results(_rows_in_worker, ((*args, *span) for span in ranges), workers) as results:
 
-        def ordered() -> Iterator[list[dict]]:
-            todo = iter(ranges)
-            pending: deque = deque()
-            while True:
-                while len(pending) < 2 * workers and (span := next(todo, None)) is not None:
-                    pending.append(pool.apply_async(_rows_in_worker, (*args, *span)))
-                if not pending:
-                    return
-                rows, held = pending.popleft().get()
+        def rows_counting_held() -> Iterator[list[dict]]:
+            for rows, held in results:
                 for camera, count in held.items():
                     step.held_frames[camera] = step.held_frames.get(camera, 0) + count
                 yield rows
 
-        yield ordered()
+        yield rows_counting_held()
 
 
 def build_point_clouds(cfg: BuildPointCloudsConfig) -> Path:

@@ -435,6 +435,23 @@ def _versions() -> dict:
     return out
 
 
+def table_fingerprint(dataset: Path) -> str:
+    """sha256 (16 hex digits) of the content of a LeRobot dataset's frame tables
+    (``data/**/*.parquet``): each table's columns and types in Arrow's IPC format, metadata dropped."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    digest = hashlib.sha256()
+    for path in sorted((dataset / "data").rglob("*.parquet")):
+        digest.update(path.relative_to(dataset).as_posix().encode())
+        parquet = pq.ParquetFile(path)
+        schema = parquet.schema_arrow.remove_metadata()
+        digest.update(schema.serialize())
+        for batch in parquet.iter_batches(batch_size=256):
+            digest.update(pa.RecordBatch.from_arrays(batch.columns, schema=schema).serialize())
+    return digest.hexdigest()[:16]
+
+
 def data_fingerprint(data: Path) -> dict[str, str]:
     """sha256 of the frame tables (``data/**/*.parquet``: states, actions, depth, clouds) of the
     demos and of their clouds, so that cells run on other machines or days can be checked to have
@@ -444,20 +461,7 @@ def data_fingerprint(data: Path) -> dict[str, str]:
     not the file's bytes: the Hugging Face writer stamps a random ``fingerprint`` into every
     parquet file's metadata, so two recordings of the same seeds differ in bytes but not in
     content. (Cells written before 2026-12-17 hashed the bytes; ``fingerprint_of`` says which.)"""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    out = {}
-    for name in ("demos_rgbd", "demos_pointclouds"):
-        digest = hashlib.sha256()
-        for path in sorted((data / name / "data").rglob("*.parquet")):
-            digest.update(path.relative_to(data / name).as_posix().encode())
-            parquet = pq.ParquetFile(path)
-            schema = parquet.schema_arrow.remove_metadata()
-            digest.update(schema.serialize())
-            for batch in parquet.iter_batches(batch_size=256):
-                digest.update(pa.RecordBatch.from_arrays(batch.columns, schema=schema).serialize())
-        out[name] = digest.hexdigest()[:16]
+    out = {name: table_fingerprint(data / name) for name in ("demos_rgbd", "demos_pointclouds")}
     out["fingerprint_of"] = "table content"
     return out
 

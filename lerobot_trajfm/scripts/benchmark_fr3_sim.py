@@ -88,10 +88,10 @@ def time_episode(seed: int, steps: int, render: bool) -> dict:
 
 
 def time_recording(episodes: int, seed: int, workers: int | None = None) -> dict:
-    from lerobot_trajfm.experiments.harness import data_fingerprint
+    from lerobot_trajfm.experiments.harness import table_fingerprint
 
     with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp) / "demos_rgbd"  # the layout data_fingerprint reads
+        root = Path(tmp) / "fr3_kitchen_rgbd"
         cmd = [str(Path(sys.executable).parent / "lerobot-trajfm-record-fr3-kitchen"), f"--num_episodes={episodes}",
                f"--root={root}", f"--seed={seed}"]  # fmt: skip
         if workers is not None:
@@ -104,8 +104,7 @@ def time_recording(episodes: int, seed: int, workers: int | None = None) -> dict
             raise RuntimeError(result.stderr[-3000:])
         meta = json.loads((root / "meta" / "trajfm_recording.json").read_text())
         frames = sum(e["length"] for e in meta["kept"])
-        (Path(tmp) / "demos_pointclouds" / "data").mkdir(parents=True)
-        tables = data_fingerprint(Path(tmp))["demos_rgbd"]
+        tables = table_fingerprint(root)
     return {"episodes": episodes, "workers": workers, "frames": frames, "dropped_seeds": meta["dropped_seeds"],
             "wall_clock_s": round(wall, 1), "s_per_episode": round(wall / episodes, 2), "tables_fingerprint": tables,
             "command": " ".join(["lerobot-trajfm-record-fr3-kitchen", *cmd[1:]])}  # fmt: skip

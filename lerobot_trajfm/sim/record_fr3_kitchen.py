@@ -30,9 +30,6 @@ import contextlib
 import dataclasses
 import json
 import logging
-import multiprocessing
-import os
-from collections import deque
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -44,6 +41,7 @@ from tqdm import tqdm
 from ..datasets.io import atomic_dataset_dir
 from ..robots.dataset_format import DEPTH, IMAGE, POSE, dataset_features
 from ..robots.embodiments import FRANKA_FR3
+from ..workers import default_workers, ordered_results
 from .fr3_kitchen import MAX_STEPS, TASK, TASKS, FR3KitchenSim, check_task
 from .scene import KITCHEN_CAMERAS
 
@@ -113,21 +111,15 @@ def _record_in_worker(task: str, height: int, width: int, max_steps: int, seed: 
     return run_recorded_episode(_WORKER_SIM, seed, features)
 
 
-def _num_workers(cfg: RecordFR3KitchenConfig, max_attempts: int) -> int:
-    if cfg.num_workers is not None:
-        return min(cfg.num_workers, max_attempts)
-    return max(1, min(len(os.sched_getaffinity(0)), 4, max_attempts))
-
-
 @contextlib.contextmanager
 def recorded_episodes(
     cfg: RecordFR3KitchenConfig, features: dict, max_attempts: int
 ) -> Iterator[Iterator[tuple[list[dict], dict]]]:
     """The episodes of seeds ``cfg.seed, cfg.seed + 1, ...`` in seed order, as (frames, result),
-    simulated by ``_num_workers`` processes at most ``2 * workers`` episodes ahead of the reader
-    (an episode's frames are ~50 MB). Leaving the context stops the workers."""
+    simulated in this process or by ``--num_workers`` processes (at most two episodes per worker
+    ahead of the reader). Leaving the context stops the workers."""
     seeds = range(cfg.seed, cfg.seed + max_attempts)
-    workers = _num_workers(cfg, max_attempts)
+    workers = min(cfg.num_workers or default_workers(), max_attempts)
     if workers == 1:
         sim = FR3KitchenSim(
             cfg.task, image_height=cfg.image_height, image_width=cfg.image_width, max_steps=cfg.max_episode_steps
@@ -138,21 +130,9 @@ def recorded_episodes(
             sim.close()
         return
     logger.info("Simulating episodes in %d worker processes", workers)
-    # spawn, not fork: a forked child would inherit this process's GL and thread state
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:  # exit terminates the workers
-
-        def ordered() -> Iterator[tuple[list[dict], dict]]:
-            args = (cfg.task, cfg.image_height, cfg.image_width, cfg.max_episode_steps)
-            todo = iter(seeds)
-            pending: deque = deque()
-            while True:
-                while len(pending) < 2 * workers and (seed := next(todo, None)) is not None:
-                    pending.append(pool.apply_async(_record_in_worker, (*args, seed, features)))
-                if not pending:
-                    return
-                yield pending.popleft().get()
-
-        yield ordered()
+    args = (cfg.task, cfg.image_height, cfg.image_width, cfg.max_episode_steps)
+    with ordered_results(_record_in_worker, ((*args, seed, features) for seed in seeds), workers) as episodes:
+        yield episodes
 
 
 def record(cfg: RecordFR3KitchenConfig) -> Path:
