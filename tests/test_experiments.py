@@ -544,3 +544,82 @@ def test_training_marker_is_trusted_only_when_whole(tmp_path, monkeypatch):
     checkpoint, record, _ = harness.train(spec, cell, tmp_path / "clouds", tmp_path, "cpu")
     assert (record["reused"], len(runs)) == (False, 2)
     assert json.loads(done.read_text())["curve"] == [{"step": max(1, spec.steps // 20), "loss": 0.5}]
+
+
+def _fake_lerobot(monkeypatch, runs: list) -> None:
+    """Stands in for lerobot-train (a checkpoint and one loss line) and lerobot-eval (episode i of
+    ``--seed=S`` succeeds iff S + i is even, its reward S + i), recording each command."""
+
+    def fake_run(cmd, log):
+        args = dict(a[2:].split("=", 1) for a in cmd[1:] if a.startswith("--") and "=" in a)
+        out = Path(args["output_dir"])
+        log.parent.mkdir(parents=True, exist_ok=True)
+        runs.append(cmd)
+        if Path(cmd[0]).name == "lerobot-train":
+            (out / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+            log.write_text("INFO x step:1 smpl:8 loss:0.5\n")
+            return 2.0
+        seeds = range(int(args["seed"]), int(args["seed"]) + int(args["eval.n_episodes"]))
+        metrics = {"sum_rewards": [float(s) for s in seeds], "max_rewards": [1.0 for _ in seeds],
+                   "successes": [s % 2 == 0 for s in seeds]}  # fmt: skip
+        out.mkdir(parents=True)
+        overall = {"n_episodes": len(seeds), "pc_success": 0.0}
+        (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}], "overall": overall}))
+        return 3.0
+
+    monkeypatch.setattr(harness, "_run", fake_run)
+    monkeypatch.setattr(harness, "prepare_data",
+                        lambda spec, task, work: (harness.data_dir(spec, task, work) / "demos_pointclouds", {}))  # fmt: skip
+    monkeypatch.setattr(harness, "data_fingerprint", lambda data: {"fake": "0"})
+    from lerobot_trajfm.scripts import main_job
+
+    monkeypatch.setattr(main_job, "kept_demo_seeds", lambda root, task: [0, 1])
+
+
+def test_growing_a_cell_adds_only_the_missing_episodes(tmp_path, monkeypatch):
+    """--grow_eval=true: a finished 2-episode cell asked for 5 gets episodes 2-4 (seeds 100002..)
+    from its kept checkpoint; episodes 0-1 are kept, not evaluated again; nothing is retrained; a cell
+    whose checkpoint is gone, or a grow that fails, leaves the JSON as it was."""
+    runs = []
+    _fake_lerobot(monkeypatch, runs)
+    results, work = tmp_path / "results", tmp_path / "work"
+    name = "drawer-open-v3__trajfm__seed0"
+    cfg = harness.ExperimentConfig(grid="smoke", results_dir=results, work_dir=work, cells=[name])
+    assert harness.run(cfg) == {name: "ran"}
+    first = json.loads((results / f"{name}.json").read_text())
+    assert [e["seed"] for e in first["episodes"]] == [100000, 100001] and len(runs) == 2
+    with pytest.raises(ValueError, match=r"eval_episodes: recorded 2, asked 5.*--grow_eval=true"):
+        harness.run(replace(cfg, eval_episodes=5))  # without the flag: another budget
+    grow = replace(cfg, eval_episodes=5, grow_eval=True)
+    assert harness.run(replace(grow, dry_run=True)) == {name: "to grow (2 of 5 episodes)"} and len(runs) == 2
+    assert harness.run(grow) == {name: "grew"}
+    assert len(runs) == 3 and Path(runs[-1][0]).name == "lerobot-eval"  # one evaluation, no training
+    assert "--seed=100002" in runs[-1] and "--eval.n_episodes=3" in runs[-1]
+    grown = json.loads((results / f"{name}.json").read_text())
+    assert [e["seed"] for e in grown["episodes"]] == [100000 + i for i in range(5)]
+    assert grown["episodes"][:2] == first["episodes"]
+    assert [e["success"] for e in grown["episodes"]] == [True, False, True, False, True]
+    assert grown["cell"]["eval_episodes"] == 5 and grown["overall"]["n_episodes"] == 5
+    assert grown["overall"]["pc_success"] == 60.0 and grown["overall"]["avg_sum_reward"] == 100002.0
+    assert grown["wall_clock_s"]["eval_s"] == 6.0 and grown["wall_clock_s"]["train_s"] == first["wall_clock_s"]["train_s"]
+    assert [(r["first_seed"], r["episodes"]) for r in grown["evaluations"]] == [(100000, 2), (100002, 3)]
+    assert grown["evaluations"][0]["command"] == first["commands"]["eval"] and grown["commands"] == first["commands"]
+    assert grown["held_out"]["eval_initial_states"] == 5
+    # grown cells count as finished at their new size, and can grow again
+    assert harness.run(grow) == {name: "finished earlier"} and len(runs) == 3
+    assert harness.run(replace(grow, eval_episodes=6)) == {name: "grew"}
+    again = json.loads((results / f"{name}.json").read_text())
+    assert [(r["first_seed"], r["episodes"]) for r in again["evaluations"]] == [(100000, 2), (100002, 3), (100005, 1)]
+    with pytest.raises(ValueError, match="eval_episodes: recorded 6, asked 3"):  # never shrinks
+        harness.run(replace(grow, eval_episodes=3))
+    # another training than the one recorded (here: other steps would be refused as a budget; a
+    # changed save_freq is not a budget field, but names another training directory)
+    saved = (results / f"{name}.json").read_text()
+    with pytest.raises(ValueError, match="from another training.*--eval_checkpoints"):
+        harness.run(replace(grow, eval_episodes=8, eval_checkpoints=[2]))
+    # its checkpoint gone (another machine, or outputs removed): refused, the JSON untouched
+    for path in (work / "train").rglob("trajfm_train_done.json"):
+        path.unlink()
+    with pytest.raises(FileNotFoundError, match=rf"{name}: cannot add episodes.*another --results_dir"):
+        harness.run(replace(grow, eval_episodes=8))
+    assert (results / f"{name}.json").read_text() == saved and len(runs) == 4

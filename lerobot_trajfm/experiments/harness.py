@@ -10,6 +10,8 @@ real ``lerobot-train`` + ``lerobot-eval``, written as one JSON per finished cell
         --cells='[assembly-v3__trajfm@rk4_1__seed0,assembly-v3__trajfm@euler_4__seed0]'
     # success vs training time along one run: its checkpoints at 800 and 1600 steps evaluated too
     lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu --steps=2400 --eval_checkpoints='[800,1600]'
+    # 20-episode cells grown to 50 from their kept checkpoints (seeds 100020.. added, 0-19 kept)
+    lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu --steps=2400 --eval_episodes=50 --grow_eval=true
 
 How it accumulates: a cell's result lands in ``<results_dir>/<cell>.json`` only when its
 training and evaluation both finished (written to a temporary file and renamed), so a grid can be
@@ -17,7 +19,10 @@ interrupted, resumed, and split across runs and machines: finished cells are ski
 interrupted cell leaves no JSON and is redone (its half-written training directory is removed
 first). A finished cell counts only at the budget it ran with: resuming a results dir with another
 value of any :data:`RESUME_FIELDS` (steps, demos, points, batch, preset, seeds, extra args) or other
-evaluation episodes is refused before anything runs (:func:`resume_conflicts`). Demos and clouds are recorded once per task into ``<work_dir>/data``; cells whose training
+evaluation episodes is refused before anything runs (:func:`resume_conflicts`); with
+``--grow_eval=true``, cells with fewer episodes than asked get the missing ones from their kept
+checkpoint instead (:func:`grow_cell`: the JSON is replaced only once the added episodes finished).
+Demos and clouds are recorded once per task into ``<work_dir>/data``; cells whose training
 flags are identical (a method and its inference-only ablations, e.g. Euler at eval) share one
 training run. Checkpoints stay in ``work_dir`` (outside git); commit only ``results_dir``.
 
@@ -180,6 +185,10 @@ class ExperimentConfig:
     eval_checkpoints: list[int] | None = None
     device: str = "cpu"
     dry_run: bool = False  # list the cells and whether they are finished, run nothing
+    # Finished cells with fewer evaluation episodes than --eval_episodes get the missing ones (the
+    # next seeds) from their kept checkpoint, appended to their JSON (grow_cell); without it such a
+    # results dir is refused as another budget.
+    grow_eval: bool = False
 
 
 def check_spec(spec: GridSpec) -> None:
@@ -201,10 +210,12 @@ RESUME_FIELDS = ("num_demos", "demo_seed", "num_points", "steps", "batch_size", 
                  "eval_seed", "extra_train_args", "extra_eval_args")  # fmt: skip
 
 
-def resume_conflicts(path: Path, spec: GridSpec, cell: Cell) -> list[str]:
+def resume_conflicts(path: Path, spec: GridSpec, cell: Cell, grow: bool = False) -> list[str]:
     """How the finished cell at ``path`` was run differently from what ``spec`` asks now
     ("field: recorded X, asked Y"), or [] if it is the same cell. Fields a cell predates are not
-    compared. An unreadable cell file is an error naming it (never treated as to-do and overwritten)."""
+    compared. With ``grow``, fewer evaluation episodes than asked is no conflict (:func:`grow_cell`
+    adds the missing ones); more is. An unreadable cell file is an error naming it (never treated as
+    to-do and overwritten)."""
     try:
         recorded = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as err:
@@ -216,6 +227,8 @@ def resume_conflicts(path: Path, spec: GridSpec, cell: Cell) -> list[str]:
     out = []
     for name in (*RESUME_FIELDS, "eval_episodes"):
         if recorded_as.get(name) is not None and recorded_as[name] != asked[name]:
+            if grow and name == "eval_episodes" and recorded_as[name] < asked[name]:
+                continue
             out.append(f"{name}: recorded {recorded_as[name]!r}, asked {asked[name]!r}")
     return out
 
@@ -256,11 +269,16 @@ def _run(cmd: list[str], log: Path) -> float:
     return time.perf_counter() - start
 
 
+def data_dir(spec: GridSpec, task: str, work: Path) -> Path:
+    """Where the demos (``demos_rgbd``) and clouds (``demos_pointclouds``) of ``task`` live."""
+    return work / "data" / _data_name(spec, task)
+
+
 def prepare_data(spec: GridSpec, task: str, work: Path) -> tuple[Path, dict]:
     """Demos and clouds of ``task``, once per grid work dir (atomic: the writers move into place)."""
     from ..scripts.main_job import FR3_KITCHEN_CROP_MAX, FR3_KITCHEN_CROP_MIN, is_fr3_kitchen_task
 
-    data = work / "data" / _data_name(spec, task)
+    data = data_dir(spec, task, work)
     demos, clouds = data / "demos_rgbd", data / "demos_pointclouds"
     times = {}
     fr3 = is_fr3_kitchen_task(task)
@@ -348,13 +366,10 @@ def _read_train_done(done: Path) -> dict | None:
     return record if isinstance(record, dict) and "seconds" in record else None
 
 
-def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> tuple[Path, dict, list[str]]:
-    """Train (or reuse a finished training with identical flags); returns the checkpoint and the
-    training's record (its own wall-clock and loss curve, kept with it, so a reusing cell reports them
-    too, with ``reused: true``)."""
+def train_command(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> tuple[Path, list[str]]:
+    """The training directory of ``cell`` (shared by every cell with the same training flags) and
+    the ``lerobot-train`` command that fills it."""
     out = work / "train" / cell.task / f"{_train_key(spec, cell)}_seed{cell.seed}"
-    done = out / "trajfm_train_done.json"
-    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
     log_freq = max(1, spec.steps // 20)
     cmd = [
         _bin("lerobot-train"), "--policy.type=trajfm", f"--policy.preset={spec.preset}", f"--policy.device={device}",
@@ -364,6 +379,17 @@ def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> 
         f"--save_freq={_save_freq(spec)}", f"--log_freq={log_freq}", "--num_workers=0", f"--seed={cell.seed}",
         *method_flags(cell.method)[0], *spec.extra_train_args,
     ]  # fmt: skip
+    return out, cmd
+
+
+def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> tuple[Path, dict, list[str]]:
+    """Train (or reuse a finished training with identical flags); returns the checkpoint and the
+    training's record (its own wall-clock and loss curve, kept with it, so a reusing cell reports them
+    too, with ``reused: true``)."""
+    out, cmd = train_command(spec, cell, clouds, work, device)
+    done = out / "trajfm_train_done.json"
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    log_freq = max(1, spec.steps // 20)
     record = _read_train_done(done) if checkpoint.exists() else None
     if record is not None:
         return checkpoint, {**record, "reused": True}, cmd  # shared with an earlier cell (or run)
@@ -376,15 +402,21 @@ def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> 
     return checkpoint, {**record, "reused": False}, cmd
 
 
-def evaluate(spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: str) -> tuple[dict, float, list[str]]:
+def evaluate(
+    spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: str, first: int = 0
+) -> tuple[dict, float, list[str]]:
+    """``lerobot-eval`` of ``checkpoint`` on the cell's episodes from the ``first``-th on (seeds
+    ``eval_seed + first``, ...): all of them by default; ``first > 0`` adds episodes to a cell
+    (:func:`grow_cell`)."""
     from ..scripts.main_job import is_fr3_kitchen_task
 
     fr3 = is_fr3_kitchen_task(cell.task)
+    n = cell.eval_episodes - first
     env_args = ["--env.type=fr3_kitchen_rgbd" if fr3 else "--env.type=metaworld_rgbd", f"--env.task={cell.task}"]
     cmd = [
         _bin("lerobot-eval"), f"--policy.path={checkpoint}", f"--policy.device={device}", *env_args,
-        f"--eval.n_episodes={cell.eval_episodes}", f"--eval.batch_size={min(spec.eval_batch_size, cell.eval_episodes)}",
-        "--eval.use_async_envs=false", f"--seed={spec.eval_seed}",
+        f"--eval.n_episodes={n}", f"--eval.batch_size={min(spec.eval_batch_size, n)}",
+        "--eval.use_async_envs=false", f"--seed={spec.eval_seed + first}",
         *method_flags(cell.method)[1], *spec.extra_eval_args,
     ]  # fmt: skip
     # One directory (and log) per distinct evaluation, so cells of other budgets or grids that share
@@ -400,7 +432,7 @@ def evaluate(spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: s
     for task in info["per_task"]:
         m = task["metrics"]
         for sum_r, max_r, success in zip(m["sum_rewards"], m["max_rewards"], m["successes"], strict=True):
-            row = {"seed": spec.eval_seed + len(episodes), "sum_reward": float(sum_r),
+            row = {"seed": spec.eval_seed + first + len(episodes), "sum_reward": float(sum_r),
                    "max_reward": float(max_r), "success": bool(success)}  # fmt: skip
             if fr3:  # the env's reward is graded progress: >= 0.5 once S1 is reached, 1 at success
                 row["s1_success"] = float(max_r) >= 0.5
@@ -513,6 +545,83 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
     return result
 
 
+def _evaluation_record(result: dict) -> dict:
+    """One ``lerobot-eval`` run of a cell: which episodes, what ran, where and how long."""
+    seeds = [e["seed"] for e in result["episodes"]]
+    return {"first_seed": seeds[0] if seeds else None, "episodes": len(seeds),
+            "eval_s": result["wall_clock_s"]["eval_s"], "command": result["commands"]["eval"],
+            "git_commit": result["git_commit"], "machine": result["machine"], "versions": result["versions"],
+            "overall": result["overall"]}  # fmt: skip
+
+
+def grow_cell(spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: Path, device: str) -> dict:
+    """A finished cell with fewer evaluation episodes than ``cell.eval_episodes``, given the missing
+    ones: its kept checkpoint evaluated on the next seeds (``eval_seed + n``, ...), the episodes
+    appended, the summaries (``overall``, ``held_out``, eval wall-clock) redone over all of them, and
+    each ``lerobot-eval`` run listed under ``evaluations``. The episodes it has are not evaluated again.
+
+    The added episodes come from another ``lerobot-eval`` process: their initial states are those of
+    their seeds, as in one longer evaluation, but the policy's noise is drawn from that process's own
+    seeded stream, so they are not bit-identical to a single evaluation of all the episodes (equally
+    valid samples; the same command twice gives the same ones).
+
+    Refused, with the cell's JSON left as it was, when the training the cell recorded is not the one
+    this command's flags name, or its checkpoint is no longer on this machine (then rerun the cell
+    into another ``--results_dir``)."""
+    from ..scripts.main_job import kept_demo_seeds
+    from .initial_states import held_out_report
+
+    name = cell.name
+    have = recorded.get("episodes") or []
+    seeds = [e.get("seed") for e in have]
+    if seeds != list(range(spec.eval_seed, spec.eval_seed + len(seeds))):
+        raise ValueError(
+            f"{name}: its episodes' seeds are not {spec.eval_seed}, {spec.eval_seed + 1}, ...; cannot add to them"
+        )
+    clouds = data_dir(spec, cell.task, work) / "demos_pointclouds"
+    out, train_cmd = train_command(spec, cell, clouds, work, device)
+    recorded_train = (recorded.get("commands") or {}).get("train") or []
+    if recorded_train[1:] != train_cmd[1:]:  # the binary's path may differ between checkouts
+        wanted = next((a for a in recorded_train if a.startswith("--output_dir=")), "none recorded")
+        raise ValueError(
+            f"{name}: it was evaluated from another training ({wanted}) than this command names "
+            f"(--output_dir={out}); pass the flags it ran with (e.g. --eval_checkpoints, --steps, --work_dir)"
+        )
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    if cell.checkpoint is not None:
+        from lerobot.common.train_utils import get_step_identifier
+
+        checkpoint = out / "checkpoints" / get_step_identifier(cell.checkpoint, spec.steps) / "pretrained_model"
+    if not checkpoint.exists() or _read_train_done(out / "trajfm_train_done.json") is None:
+        raise FileNotFoundError(
+            f"{name}: cannot add episodes, its training's checkpoint {checkpoint} is not on this machine (or its "
+            "training never finished here); rerun the cell into another --results_dir instead"
+        )
+    commit = git_commit()
+    evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device, first=len(have))
+    from ..scripts.benchmark import machine
+
+    added = {"episodes": evaluation["episodes"], "wall_clock_s": {"eval_s": eval_s}, "commands": {"eval": eval_cmd},
+             "git_commit": commit, "machine": machine(), "versions": _versions(), "overall": evaluation["overall"]}  # fmt: skip
+    runs = recorded.get("evaluations") or [_evaluation_record(recorded)]
+    episodes = [*have, *evaluation["episodes"]]
+    demo_seeds = recorded.get("demo_seeds") or kept_demo_seeds(clouds.parent / "demos_rgbd", cell.task)
+    n = len(episodes)
+    result = {
+        **recorded,
+        "cell": {**recorded["cell"], "eval_episodes": n},
+        "wall_clock_s": {**recorded.get("wall_clock_s", {}), "eval_s": sum(r["eval_s"] or 0 for r in runs) + eval_s},
+        "evaluations": [*runs, _evaluation_record(added)],
+        "held_out": held_out_report(cell.task, demo_seeds, [e["seed"] for e in episodes]),
+        "episodes": episodes,
+        "overall": {"n_episodes": n, "pc_success": 100 * sum(e["success"] for e in episodes) / n,
+                    "avg_sum_reward": sum(e["sum_reward"] for e in episodes) / n,
+                    "avg_max_reward": sum(e["max_reward"] for e in episodes) / n},  # fmt: skip
+    }
+    write_json_atomic(results / f"{name}.json", result, indent=2)  # the old file stays whole until now
+    return result
+
+
 def run(cfg: ExperimentConfig) -> dict[str, str]:
     if cfg.grid not in GRIDS:
         raise ValueError(f"unknown --grid={cfg.grid!r}; choose one of {sorted(GRIDS)}")
@@ -534,7 +643,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
         if unknown:
             raise ValueError(f"unknown --cells {unknown}; this grid has {sorted(names)}")
         cells = [c for c in cells if c.name in cfg.cells]
-    conflicts = {c.name: resume_conflicts(results / f"{c.name}.json", spec, c)
+    conflicts = {c.name: resume_conflicts(results / f"{c.name}.json", spec, c, grow=cfg.grow_eval)
                  for c in cells if (results / f"{c.name}.json").exists()}  # fmt: skip
     conflicts = {name: why for name, why in conflicts.items() if why}
     if conflicts:
@@ -542,11 +651,26 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
         raise ValueError(
             f"{results} already holds cells run with another budget than this command asks: {details}. "
             "Pass another --results_dir for this budget (lerobot-trajfm-experiment-report --include puts "
-            "them side by side), or the recorded values to resume this one."
+            "them side by side), or the recorded values to resume this one"
+            + ("" if cfg.grow_eval else " (--grow_eval=true adds evaluation episodes to finished cells)") + "."
         )
     status = {}
     for i, cell in enumerate(cells, 1):
-        if (results / f"{cell.name}.json").exists():
+        path = results / f"{cell.name}.json"
+        recorded = json.loads(path.read_text()) if path.exists() else None
+        have = None if recorded is None else len(recorded.get("episodes") or [])
+        if recorded is not None and cfg.grow_eval and have < cell.eval_episodes:
+            if cfg.dry_run:
+                status[cell.name] = f"to grow ({have} of {cell.eval_episodes} episodes)"
+                continue
+            logger.info("[%d/%d] %s: %d episodes, adding %d ...", i, len(cells), cell.name, have,
+                        cell.eval_episodes - have)  # fmt: skip
+            result = grow_cell(spec, cell, recorded, results, work, cfg.device)
+            successes = sum(e["success"] for e in result["episodes"])
+            logger.info("[%d/%d] %s: %d/%d successes", i, len(cells), cell.name, successes, len(result["episodes"]))
+            status[cell.name] = "grew"
+            continue
+        if recorded is not None:
             status[cell.name] = "finished earlier"
             logger.info("[%d/%d] %s: finished earlier, skipped", i, len(cells), cell.name)
             continue
