@@ -442,7 +442,13 @@ def plot_success_vs_steps(summary: dict, path: Path) -> Path | None:
         ax.set_xlabel("training steps (solid: runs of that length; dashed: along one run)", fontsize=7)
         ax.set_ylabel(f"{'S1' if outcome == 's1' else 'success'} % (Wilson 95%)")
         ax.set_title(task if outcome == "success" else f"{task}: {_OUTCOME_LABEL[outcome]}", fontsize=9)
-        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2)  # below: never over a point
+    legend = {}  # one legend for all panels (they draw the same lines), below them: never over a point
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+    fig.tight_layout()
+    fig.legend(legend.values(), legend.keys(), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 0.0),
+               ncol=min(3, len(legend)))  # fmt: skip
     return _save(fig, path)
 
 
