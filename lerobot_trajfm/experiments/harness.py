@@ -382,6 +382,16 @@ def train_command(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: 
     return out, cmd
 
 
+def cell_checkpoint(spec: GridSpec, cell: Cell, train_dir: Path) -> Path:
+    """The checkpoint of ``train_dir`` that ``cell`` evaluates: the last, or the one saved at step
+    ``cell.checkpoint`` (``--eval_checkpoints``)."""
+    if cell.checkpoint is None:
+        return train_dir / "checkpoints" / "last" / "pretrained_model"
+    from lerobot.common.train_utils import get_step_identifier
+
+    return train_dir / "checkpoints" / get_step_identifier(cell.checkpoint, spec.steps) / "pretrained_model"
+
+
 def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> tuple[Path, dict, list[str]]:
     """Train (or reuse a finished training with identical flags); returns the checkpoint and the
     training's record (its own wall-clock and loss curve, kept with it, so a reusing cell reports them
@@ -509,10 +519,7 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
     checkpoint, training, train_cmd = train(spec, cell, clouds, work, device)
     train_s = training.get("seconds")
     if cell.checkpoint is not None:
-        from lerobot.common.train_utils import get_step_identifier
-
-        step_dir = get_step_identifier(cell.checkpoint, spec.steps)
-        checkpoint = checkpoint.parents[1] / step_dir / "pretrained_model"
+        checkpoint = cell_checkpoint(spec, cell, checkpoint.parents[2])
         if not checkpoint.exists():
             raise FileNotFoundError(f"{cell.name}: its training saved no checkpoint at step {cell.checkpoint}: {checkpoint}")
         # steps cost the same throughout a run: the wall-clock up to this checkpoint, pro rata
@@ -568,7 +575,6 @@ def grow_cell(spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: P
     Refused, with the cell's JSON left as it was, when the training the cell recorded is not the one
     this command's flags name, or its checkpoint is no longer on this machine (then rerun the cell
     into another ``--results_dir``)."""
-    from ..scripts.main_job import kept_demo_seeds
     from .initial_states import held_out_report
 
     name = cell.name
@@ -587,11 +593,7 @@ def grow_cell(spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: P
             f"{name}: it was evaluated from another training ({wanted}) than this command names "
             f"(--output_dir={out}); pass the flags it ran with (e.g. --eval_checkpoints, --steps, --work_dir)"
         )
-    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
-    if cell.checkpoint is not None:
-        from lerobot.common.train_utils import get_step_identifier
-
-        checkpoint = out / "checkpoints" / get_step_identifier(cell.checkpoint, spec.steps) / "pretrained_model"
+    checkpoint = cell_checkpoint(spec, cell, out)
     if not checkpoint.exists() or _read_train_done(out / "trajfm_train_done.json") is None:
         raise FileNotFoundError(
             f"{name}: cannot add episodes, its training's checkpoint {checkpoint} is not on this machine (or its "
@@ -605,14 +607,13 @@ def grow_cell(spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: P
              "git_commit": commit, "machine": machine(), "versions": _versions(), "overall": evaluation["overall"]}  # fmt: skip
     runs = recorded.get("evaluations") or [_evaluation_record(recorded)]
     episodes = [*have, *evaluation["episodes"]]
-    demo_seeds = recorded.get("demo_seeds") or kept_demo_seeds(clouds.parent / "demos_rgbd", cell.task)
     n = len(episodes)
     result = {
         **recorded,
         "cell": {**recorded["cell"], "eval_episodes": n},
         "wall_clock_s": {**recorded.get("wall_clock_s", {}), "eval_s": sum(r["eval_s"] or 0 for r in runs) + eval_s},
         "evaluations": [*runs, _evaluation_record(added)],
-        "held_out": held_out_report(cell.task, demo_seeds, [e["seed"] for e in episodes]),
+        "held_out": held_out_report(cell.task, recorded["demo_seeds"], [e["seed"] for e in episodes]),
         "episodes": episodes,
         "overall": {"n_episodes": n, "pc_success": 100 * sum(e["success"] for e in episodes) / n,
                     "avg_sum_reward": sum(e["sum_reward"] for e in episodes) / n,
