@@ -467,6 +467,38 @@ def test_cells_on_other_demos_are_rows_of_their_own(tmp_path):
         report.summarise(report.load_cells(tmp_path))
 
 
+def test_cells_on_another_recording_of_the_demos_are_flagged(tmp_path):
+    """Two recordings of the same demo seeds whose tables differ (e.g. recorded on another CPU):
+    the report still pairs their cells (same seeds) but names both recordings, their cells and
+    CPUs; one recording, or cells with the old byte hash, give no warning."""
+
+    def cell(method, seed, rgbd, processor, of="table content"):
+        c = _fake_cell(method, 2400, [True, False, True], seed=seed)
+        c["grid"].update(num_demos=50, demo_seed=0)
+        c["data_fingerprint"] = {"demos_rgbd": rgbd, "demos_pointclouds": rgbd[::-1], "fingerprint_of": of}
+        c["machine"] = {"processor": processor}
+        return c
+
+    cells = {"ddpm_s0": cell("ddpm", 0, "aaaa", "AMD EPYC"), "trajfm_s0": cell("trajfm", 0, "aaaa", "AMD EPYC"),
+             "trajfm_s1": cell("trajfm", 1, "bbbb", "Intel(R) Xeon(R) Processor")}  # fmt: skip
+    for name, c in cells.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(c))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    [group] = summary["demo_recordings"]
+    assert (group["task"], group["num_demos"]) == ("assembly-v3", 50)
+    assert [(r["demos_rgbd"], r["cells"], r["processors"]) for r in group["recordings"]] == [
+        ("aaaa", ["ddpm_s0", "trajfm_s0"], ["AMD EPYC"]), ("bbbb", ["trajfm_s1"], ["Intel(R) Xeon(R) Processor"])]
+    text = (tmp_path / "report.md").read_text()
+    assert "## Demo recordings" in text and "2 recordings of the same demo seeds" in text
+    assert "rgbd bbbb, clouds bbbb (on Intel(R) Xeon(R) Processor): 1 cells (trajfm_s1)" in text
+    assert summary["pairs"], "cells on both recordings are still compared"
+    # one recording: no warning; a byte-hashed (pre-2026-12-17) cell is not taken for another recording
+    cells["trajfm_s1"]["data_fingerprint"] = {"demos_rgbd": "cccc", "demos_pointclouds": "dddd"}
+    (tmp_path / "trajfm_s1.json").write_text(json.dumps(cells["trajfm_s1"]))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    assert summary["demo_recordings"] == [] and "## Demo recordings" not in (tmp_path / "report.md").read_text()
+
+
 def test_single_budget_report_draws_no_budget_curve(tmp_path):
     (tmp_path / "a.json").write_text(json.dumps(_fake_cell("trajfm", 800, [True, False], curve=False)))
     report.run(report.ReportConfig(results_dir=tmp_path))

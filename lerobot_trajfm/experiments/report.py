@@ -175,7 +175,49 @@ def summarise(cells: list[dict]) -> dict:
                     budget_pairs.append({"task": task, "method": method, "a": _budget(a), "b": _budget(b), **compared})
     for row in rows.values():
         del row["_by_episode"]
-    return {"rows": list(rows.values()), "pairs": pairs, "budget_pairs": budget_pairs}
+    return {"rows": list(rows.values()), "pairs": pairs, "budget_pairs": budget_pairs,
+            "demo_recordings": demo_recordings(cells)}  # fmt: skip
+
+
+def demo_recordings(cells: list[dict]) -> list[dict]:
+    """The (task, demos) whose cells trained on more than one recording of the same demo seeds:
+    their demos' frame tables differ in content (``data_fingerprint``; e.g. recorded on CPUs that
+    round differently), so the report's pairs across them compare the same seeds, not the same
+    data. One entry per such (task, demos), each recording with its fingerprints, cells and CPUs.
+    Cells from before the content fingerprint (bytes hashed, which differ between any two
+    recordings) are left out of the check."""
+    groups: dict[tuple, dict[tuple, dict]] = defaultdict(dict)
+    for cell in cells:
+        fp = cell.get("data_fingerprint") or {}
+        if fp.get("fingerprint_of") != "table content":
+            continue
+        key = (cell["cell"]["task"], *_demos(cell))
+        recording = groups[key].setdefault(
+            (fp["demos_rgbd"], fp["demos_pointclouds"]),
+            {"demos_rgbd": fp["demos_rgbd"], "demos_pointclouds": fp["demos_pointclouds"], "cells": [], "processors": set()},
+        )
+        recording["cells"].append(Path(cell.get("_path", cell["cell"].get("name", "?"))).stem)
+        recording["processors"].add((cell.get("machine") or {}).get("processor") or "?")
+    out = []
+    for (task, num_demos, demo_seed), recordings in sorted(groups.items()):
+        if len(recordings) > 1:
+            listed = [{**r, "cells": sorted(r["cells"]), "processors": sorted(r["processors"])} for r in recordings.values()]
+            out.append({"task": task, "num_demos": num_demos, "demo_seed": demo_seed,
+                        "recordings": sorted(listed, key=lambda r: (-len(r["cells"]), r["demos_rgbd"]))})  # fmt: skip
+    return out
+
+
+def format_recordings_markdown(summary: dict) -> str:
+    """A warning per (task, demos) trained on several recordings of its demo seeds (empty if none)."""
+    lines = []
+    for group in summary.get("demo_recordings", []):
+        demos = _demos_label(group)
+        lines.append(f"- **{group['task']}, {demos} demos: {len(group['recordings'])} recordings of the same demo seeds** "
+                     "(their frame tables differ in content), so pairs across them compare the same seeds, not the same data:")  # fmt: skip
+        for r in group["recordings"]:
+            lines.append(f"  - rgbd {r['demos_rgbd']}, clouds {r['demos_pointclouds']} (on {', '.join(r['processors'])}): "
+                         f"{len(r['cells'])} cells ({', '.join(r['cells'])})")  # fmt: skip
+    return "\n".join(lines)
 
 
 def _by_budget(rows: dict) -> dict[tuple, list[dict]]:
@@ -525,6 +567,9 @@ def run(cfg: ReportConfig) -> dict:
     if pairs:
         text += ("\n## Every pair of methods\n\nOn the (training seed, evaluation seed) episodes both have, "
                  "clustered by training seed.\n\n" + pairs + "\n")  # fmt: skip
+    recordings = format_recordings_markdown(summary)
+    if recordings:
+        text += "\n## Demo recordings\n\n" + recordings + "\n"
     budget_pairs = format_budget_pairs_markdown(summary)
     if budget_pairs:
         text += ("\n## Each method at two budgets\n\nThe larger budget (a) against the smaller (b), on the "
