@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -184,6 +184,39 @@ def test_num_demos_override_gets_its_own_data_and_trainings():
     for name in ("steps", "eval_episodes", "batch_size"):
         with pytest.raises(ValueError, match=f"--{name} must be >= 1"):
             harness.run(harness.ExperimentConfig(grid="smoke", dry_run=True, **{name: 0}))
+
+
+def test_paper_size_overrides_get_their_own_clouds_and_trainings(tmp_path):
+    """--num_points builds other clouds from the same demos (never reusing the 256-point ones),
+    --aux_batch_fraction and --preset=paper reach lerobot-train, each is its own training, and a
+    results dir of another budget is refused with the field named."""
+    spec = harness.GRIDS["metaworld_cpu"]
+    cell = harness.Cell("assembly-v3", "trajfm", 0, 50)
+    paper = replace(spec, num_points=512, aux_batch_fraction=1.0, preset="paper", batch_size=64)
+    assert harness._clouds_name(spec) == "demos_pointclouds" and harness._clouds_name(paper) == "demos_pointclouds_512pts"
+    assert harness._data_name(paper, "assembly-v3") == harness._data_name(spec, "assembly-v3")  # the same demos
+    keys = {harness._train_key(s, cell) for s in (spec, replace(spec, num_points=512), replace(spec, aux_batch_fraction=1.0))}
+    assert len(keys) == 3
+    clouds = harness.data_dir(paper, "assembly-v3", tmp_path) / harness._clouds_name(paper)
+    _, cmd = harness.train_command(paper, cell, clouds, tmp_path, "cuda")
+    assert "--policy.aux_batch_fraction=1.0" in cmd and "--policy.preset=paper" in cmd and "--batch_size=64" in cmd
+    assert f"--dataset.root={clouds}" in cmd and not any("scheduler_warmup_steps" in a for a in cmd)
+    _, cpu_cmd = harness.train_command(spec, cell, clouds, tmp_path, "cpu")
+    assert "--policy.scheduler_warmup_steps=50" in cpu_cmd and "--policy.aux_batch_fraction=0.25" in cpu_cmd
+    for flags, message in (({"num_points": 0}, "--num_points must be >= 1"),
+                           ({"aux_batch_fraction": 0.0}, "--aux_batch_fraction must lie in"),
+                           ({"aux_batch_fraction": 1.5}, "--aux_batch_fraction must lie in")):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            harness.run(harness.ExperimentConfig(grid="metaworld_cpu", dry_run=True, **flags))
+    results = tmp_path / "results"
+    results.mkdir()
+    recorded = {"cell": {"eval_episodes": 50}, "grid": json.loads(json.dumps(asdict(spec)))}
+    (results / f"{cell.name}.json").write_text(json.dumps(recorded))
+    status = harness.run(harness.ExperimentConfig(grid="metaworld_cpu", cells=[cell.name], results_dir=results, dry_run=True))
+    assert status == {cell.name: "finished earlier"}
+    with pytest.raises(ValueError, match="num_points: recorded 256, asked 512.*aux_batch_fraction: recorded 0.25, asked 1.0"):
+        harness.run(harness.ExperimentConfig(grid="metaworld_cpu", cells=[cell.name], results_dir=results, dry_run=True,
+                                             num_points=512, aux_batch_fraction=1.0))  # fmt: skip
 
 
 def test_eval_checkpoints_add_cells_and_save_what_they_evaluate():
@@ -492,6 +525,10 @@ def test_cells_on_another_recording_of_the_demos_are_flagged(tmp_path):
     assert "## Demo recordings" in text and "2 recordings of the same demo seeds" in text
     assert "rgbd bbbb, clouds bbbb (on Intel(R) Xeon(R) Processor): 1 cells (trajfm_s1)" in text
     assert summary["pairs"], "cells on both recordings are still compared"
+    # clouds of another point count from the same demos are not another recording
+    cells["trajfm_s1"]["data_fingerprint"]["demos_rgbd"] = "aaaa"
+    (tmp_path / "trajfm_s1.json").write_text(json.dumps(cells["trajfm_s1"]))
+    assert report.summarise(report.load_cells(tmp_path))["demo_recordings"] == []
     # one recording: no warning; a byte-hashed (pre-2026-12-17) cell is not taken for another recording
     cells["trajfm_s1"]["data_fingerprint"] = {"demos_rgbd": "cccc", "demos_pointclouds": "dddd"}
     (tmp_path / "trajfm_s1.json").write_text(json.dumps(cells["trajfm_s1"]))
@@ -601,8 +638,8 @@ def _fake_lerobot(monkeypatch, runs: list) -> None:
 
     monkeypatch.setattr(harness, "_run", fake_run)
     monkeypatch.setattr(harness, "prepare_data",
-                        lambda spec, task, work: (harness.data_dir(spec, task, work) / "demos_pointclouds", {}))  # fmt: skip
-    monkeypatch.setattr(harness, "data_fingerprint", lambda data: {"fake": "0"})
+                        lambda spec, task, work: (harness.data_dir(spec, task, work) / harness._clouds_name(spec), {}))  # fmt: skip
+    monkeypatch.setattr(harness, "data_fingerprint", lambda data, clouds="demos_pointclouds": {"fake": "0"})
     from lerobot_trajfm.scripts import main_job
 
     monkeypatch.setattr(main_job, "kept_demo_seeds", lambda root, task: [0, 1])
@@ -655,3 +692,25 @@ def test_growing_a_cell_adds_only_the_missing_episodes(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match=rf"{name}: cannot add episodes.*another --results_dir"):
         harness.run(replace(grow, eval_episodes=8))
     assert (results / f"{name}.json").read_text() == saved and len(runs) == 4
+
+
+def test_sim_table_wrapper_passes_the_paper_settings_to_the_harness(tmp_path):
+    """examples/reproduce_sim_table.sh is a thin wrapper of the harness: its paper-size flags parse,
+    and a dry run lists the grid's 27 cells (3 tasks x 3 methods x 3 seeds) into its own results dir."""
+    root = Path(__file__).resolve().parents[1]
+    if not (root / ".venv" / "bin" / "lerobot-trajfm-experiment").exists():
+        pytest.skip("needs the project's .venv (bash examples/bootstrap.sh)")
+    import os
+    import subprocess
+
+    out = tmp_path / "results"
+    env = {**os.environ, "OUT": str(out)}
+    run = subprocess.run(["bash", str(root / "examples" / "reproduce_sim_table.sh"), "--dry_run=true",
+                          f"--work_dir={tmp_path / 'work'}"], env=env, capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    lines = [line for line in run.stdout.splitlines() if line.endswith(": to do")]
+    assert len(lines) == 27 and "assembly-v3__trajfm__seed2: to do" in lines
+    assert not out.exists()  # a dry run writes nothing, and no report of nothing
+    bad = subprocess.run(["bash", str(root / "examples" / "reproduce_sim_table.sh"), "--dry_run=true"],
+                         env={**env, "AUX": "2"}, capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert bad.returncode != 0 and "--aux_batch_fraction must lie in (0, 1], got 2.0" in bad.stderr

@@ -176,6 +176,12 @@ class ExperimentConfig:
     num_demos: int | None = None
     batch_size: int | None = None
     preset: str | None = None
+    # Points per view in the built clouds (None: the grid's, 256). Another count gets its own clouds
+    # (and trainings), so cells of different counts in one work_dir never share them.
+    num_points: int | None = None
+    # Share of each batch for L_multistep, L_vel, L_action (None: the grid's 0.25, a CPU speed option;
+    # 1.0 is the paper's: pass it with --preset=paper on a GPU).
+    aux_batch_fraction: float | None = None
     eval_episodes: int | None = None
     # The grid's methods instead of its own (None: the grid's), e.g. '[trajfm@rk4_1,trajfm@euler_4]'
     # for the closed-loop NFE study on the grid's trainings (same work_dir: trainings are reused).
@@ -199,6 +205,8 @@ def check_spec(spec: GridSpec) -> None:
     for name in ("num_demos", "steps", "batch_size", "eval_episodes", "num_points"):
         if getattr(spec, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(spec, name)}")
+    if not 0 < spec.aux_batch_fraction <= 1:
+        raise ValueError(f"--aux_batch_fraction must lie in (0, 1], got {spec.aux_batch_fraction}")
     bad = [c for c in spec.eval_checkpoints if not 0 < c < spec.steps]
     if bad:
         raise ValueError(f"--eval_checkpoints {bad}: each must lie strictly between 0 and the {spec.steps} training steps")
@@ -270,7 +278,7 @@ def _run(cmd: list[str], log: Path) -> float:
 
 
 def data_dir(spec: GridSpec, task: str, work: Path) -> Path:
-    """Where the demos (``demos_rgbd``) and clouds (``demos_pointclouds``) of ``task`` live."""
+    """Where the demos (``demos_rgbd``) and clouds (``demos_pointclouds``, :func:`_clouds_name`) of ``task`` live."""
     return work / "data" / _data_name(spec, task)
 
 
@@ -279,7 +287,7 @@ def prepare_data(spec: GridSpec, task: str, work: Path) -> tuple[Path, dict]:
     from ..scripts.main_job import FR3_KITCHEN_CROP_MAX, FR3_KITCHEN_CROP_MIN, is_fr3_kitchen_task
 
     data = data_dir(spec, task, work)
-    demos, clouds = data / "demos_rgbd", data / "demos_pointclouds"
+    demos, clouds = data / "demos_rgbd", data / _clouds_name(spec)
     times = {}
     fr3 = is_fr3_kitchen_task(task)
     if not demos.exists():
@@ -301,6 +309,7 @@ def prepare_data(spec: GridSpec, task: str, work: Path) -> tuple[Path, dict]:
     return clouds, times
 
 
+_DEFAULT_POINTS = GridSpec.__dataclass_fields__["num_points"].default
 _DEFAULT_DATA = (GridSpec.__dataclass_fields__["num_demos"].default, GridSpec.__dataclass_fields__["demo_seed"].default)
 
 
@@ -310,6 +319,12 @@ def _data_name(spec: GridSpec, task: str) -> str:
     if (spec.num_demos, spec.demo_seed) == _DEFAULT_DATA:
         return task
     return f"{task}__{spec.num_demos}demos_seed{spec.demo_seed}"
+
+
+def _clouds_name(spec: GridSpec) -> str:
+    """The clouds' directory beside the demos: ``demos_pointclouds`` at the default 256 points per
+    view (the name earlier runs used), else ``demos_pointclouds_<P>pts`` (the same demos, other clouds)."""
+    return "demos_pointclouds" if spec.num_points == _DEFAULT_POINTS else f"demos_pointclouds_{spec.num_points}pts"
 
 
 def _train_key(spec: GridSpec, cell: Cell) -> str:
@@ -374,7 +389,9 @@ def train_command(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: 
     cmd = [
         _bin("lerobot-train"), "--policy.type=trajfm", f"--policy.preset={spec.preset}", f"--policy.device={device}",
         f"--policy.aux_batch_fraction={spec.aux_batch_fraction}", "--policy.push_to_hub=false",
-        "--policy.scheduler_warmup_steps=50", f"--dataset.repo_id=local/{cell.task}_pointclouds",
+        # the CPU budgets' few thousand steps get a warm-up of 50; other presets keep the policy's (DP3's 500)
+        *(["--policy.scheduler_warmup_steps=50"] if spec.preset == "cpu" else []),
+        f"--dataset.repo_id=local/{cell.task}_pointclouds",
         f"--dataset.root={clouds}", f"--output_dir={out}", f"--steps={spec.steps}", f"--batch_size={spec.batch_size}",
         f"--save_freq={_save_freq(spec)}", f"--log_freq={log_freq}", "--num_workers=0", f"--seed={cell.seed}",
         *method_flags(cell.method)[0], *spec.extra_train_args,
@@ -494,16 +511,19 @@ def table_fingerprint(dataset: Path) -> str:
     return digest.hexdigest()[:16]
 
 
-def data_fingerprint(data: Path) -> dict[str, str]:
+def data_fingerprint(data: Path, clouds: str = "demos_pointclouds") -> dict[str, str]:
     """sha256 of the frame tables (``data/**/*.parquet``: states, actions, depth, clouds) of the
     demos and of their clouds, so that cells run on other machines or days can be checked to have
     trained on the same demos (the recorders are seeded; videos are left out, as encoders may differ).
+    The same seeds recorded on CPUs of another make can still differ in content (seen for the FR3
+    recorder: an Intel and an AMD VM, same packages, same episode lengths and phase steps); the
+    report names such recordings (``report.demo_recordings``).
 
     What is hashed is each table's content (its columns and their types, in Arrow's IPC format),
     not the file's bytes: the Hugging Face writer stamps a random ``fingerprint`` into every
     parquet file's metadata, so two recordings of the same seeds differ in bytes but not in
     content. (Cells written before 2026-12-17 hashed the bytes; ``fingerprint_of`` says which.)"""
-    out = {name: table_fingerprint(data / name) for name in ("demos_rgbd", "demos_pointclouds")}
+    out = {"demos_rgbd": table_fingerprint(data / "demos_rgbd"), "demos_pointclouds": table_fingerprint(data / clouds)}
     out["fingerprint_of"] = "table content"
     return out
 
@@ -543,7 +563,7 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
         "commands": {"train": train_cmd, "eval": eval_cmd},
         "checkpoint_evaluated": "last" if cell.checkpoint is None else cell.checkpoint,
         "demo_seeds": demo_seeds,
-        "data_fingerprint": data_fingerprint(clouds.parent),
+        "data_fingerprint": data_fingerprint(clouds.parent, clouds.name),
         "held_out": held_out_report(cell.task, demo_seeds, eval_seeds),
         **evaluation,
     }
@@ -584,7 +604,7 @@ def grow_cell(spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: P
         raise ValueError(
             f"{name}: its episodes' seeds are not {spec.eval_seed}, {spec.eval_seed + 1}, ...; cannot add to them"
         )
-    clouds = data_dir(spec, cell.task, work) / "demos_pointclouds"
+    clouds = data_dir(spec, cell.task, work) / _clouds_name(spec)
     out, train_cmd = train_command(spec, cell, clouds, work, device)
     recorded_train = (recorded.get("commands") or {}).get("train") or []
     if recorded_train[1:] != train_cmd[1:]:  # the binary's path may differ between checkouts
@@ -629,7 +649,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
     spec = GRIDS[cfg.grid]
     overrides = {
         "steps": cfg.steps, "num_demos": cfg.num_demos, "batch_size": cfg.batch_size, "preset": cfg.preset,
-        "eval_episodes": cfg.eval_episodes,
+        "num_points": cfg.num_points, "aux_batch_fraction": cfg.aux_batch_fraction, "eval_episodes": cfg.eval_episodes,
         "methods": None if cfg.methods is None else tuple(cfg.methods),
         "eval_checkpoints": None if cfg.eval_checkpoints is None else tuple(cfg.eval_checkpoints),
     }  # fmt: skip

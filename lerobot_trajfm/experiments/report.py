@@ -181,9 +181,10 @@ def summarise(cells: list[dict]) -> dict:
 
 def demo_recordings(cells: list[dict]) -> list[dict]:
     """The (task, demos) whose cells trained on more than one recording of the same demo seeds:
-    their demos' frame tables differ in content (``data_fingerprint``; e.g. recorded on CPUs that
-    round differently), so the report's pairs across them compare the same seeds, not the same
-    data. One entry per such (task, demos), each recording with its fingerprints, cells and CPUs.
+    their demos' frame tables differ in content (``data_fingerprint["demos_rgbd"]``; e.g. recorded
+    on CPUs that round differently), so the report's pairs across them compare the same seeds, not
+    the same data. One entry per such (task, demos), each recording with its fingerprint, the
+    fingerprints of the clouds built from it (several for several point counts), cells and CPUs.
     Cells from before the content fingerprint (bytes hashed, which differ between any two
     recordings) are left out of the check."""
     groups: dict[tuple, dict[tuple, dict]] = defaultdict(dict)
@@ -193,15 +194,16 @@ def demo_recordings(cells: list[dict]) -> list[dict]:
             continue
         key = (cell["cell"]["task"], *_demos(cell))
         recording = groups[key].setdefault(
-            (fp["demos_rgbd"], fp["demos_pointclouds"]),
-            {"demos_rgbd": fp["demos_rgbd"], "demos_pointclouds": fp["demos_pointclouds"], "cells": [], "processors": set()},
+            fp["demos_rgbd"], {"demos_rgbd": fp["demos_rgbd"], "demos_pointclouds": set(), "cells": [], "processors": set()}
         )
+        recording["demos_pointclouds"].add(fp["demos_pointclouds"])
         recording["cells"].append(Path(cell.get("_path", cell["cell"].get("name", "?"))).stem)
         recording["processors"].add((cell.get("machine") or {}).get("processor") or "?")
     out = []
     for (task, num_demos, demo_seed), recordings in sorted(groups.items()):
         if len(recordings) > 1:
-            listed = [{**r, "cells": sorted(r["cells"]), "processors": sorted(r["processors"])} for r in recordings.values()]
+            listed = [{**r, "demos_pointclouds": sorted(r["demos_pointclouds"]), "cells": sorted(r["cells"]),
+                       "processors": sorted(r["processors"])} for r in recordings.values()]  # fmt: skip
             out.append({"task": task, "num_demos": num_demos, "demo_seed": demo_seed,
                         "recordings": sorted(listed, key=lambda r: (-len(r["cells"]), r["demos_rgbd"]))})  # fmt: skip
     return out
@@ -215,7 +217,7 @@ def format_recordings_markdown(summary: dict) -> str:
         lines.append(f"- **{group['task']}, {demos} demos: {len(group['recordings'])} recordings of the same demo seeds** "
                      "(their frame tables differ in content), so pairs across them compare the same seeds, not the same data:")  # fmt: skip
         for r in group["recordings"]:
-            lines.append(f"  - rgbd {r['demos_rgbd']}, clouds {r['demos_pointclouds']} (on {', '.join(r['processors'])}): "
+            lines.append(f"  - rgbd {r['demos_rgbd']}, clouds {', '.join(r['demos_pointclouds'])} (on {', '.join(r['processors'])}): "
                          f"{len(r['cells'])} cells ({', '.join(r['cells'])})")  # fmt: skip
     return "\n".join(lines)
 
