@@ -278,21 +278,26 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     assert len(prints) == 1
     assert dict(next(iter(prints))).keys() == {"demos_rgbd", "demos_pointclouds", "fingerprint_of"}
     data = next((work / "data").iterdir())  # the one task's demos
-    before = harness.data_fingerprint(data)
-    path = next((data / "demos_pointclouds" / "data").rglob("*.parquet"))
+    clouds = harness._clouds_name(harness.GRIDS["smoke"])  # 64 points: demos_pointclouds_64pts
+    fingerprint = lambda: harness.data_fingerprint(data, clouds)  # noqa: E731
+    before = fingerprint()
+    assert before == dict(next(iter(prints)))
+    path = next((data / clouds / "data").rglob("*.parquet"))
     saved = path.read_bytes()
     original = pq.read_table(path)
     assert b'"fingerprint": "' in original.schema.metadata[b"huggingface"]
     hf = original.schema.metadata[b"huggingface"].replace(b'"fingerprint": "', b'"fingerprint": "f00d')
     pq.write_table(original.replace_schema_metadata({**original.schema.metadata, b"huggingface": hf}), path)
-    assert path.read_bytes() != saved and harness.data_fingerprint(data) == before
+    assert path.read_bytes() != saved and fingerprint() == before
     column = original.column_names.index("observation.state")
     field = original.schema.field(column)
     state = pa.array([[v + 1e-3 for v in row] for row in original["observation.state"].to_pylist()], field.type)
     pq.write_table(original.set_column(column, field, state), path)
-    assert harness.data_fingerprint(data)["demos_pointclouds"] != before["demos_pointclouds"]
-    assert harness.data_fingerprint(data)["demos_rgbd"] == before["demos_rgbd"]
+    assert fingerprint()["demos_pointclouds"] != before["demos_pointclouds"]
+    assert fingerprint()["demos_rgbd"] == before["demos_rgbd"]
     path.write_bytes(saved)
+    with pytest.raises(FileNotFoundError, match="no frame tables"):  # a wrong directory is no fingerprint
+        harness.data_fingerprint(data)
     # an interrupted cell (no JSON) is redone, a finished one is skipped; the redone cell reuses the
     # finished training and still reports that training's own wall-clock and curve
     first = json.loads((results / f"{next(iter(status))}.json").read_text())

@@ -500,8 +500,11 @@ def table_fingerprint(dataset: Path) -> str:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    paths = sorted((dataset / "data").rglob("*.parquet"))
+    if not paths:
+        raise FileNotFoundError(f"no frame tables (data/**/*.parquet) under {dataset}: not a LeRobot dataset")
     digest = hashlib.sha256()
-    for path in sorted((dataset / "data").rglob("*.parquet")):
+    for path in paths:
         digest.update(path.relative_to(dataset).as_posix().encode())
         parquet = pq.ParquetFile(path)
         schema = parquet.schema_arrow.remove_metadata()
