@@ -17,7 +17,9 @@ itself at another budget (more demos or steps, or a later checkpoint). With more
 seed, a row also gives each seed's success and a two-stage (seeds, then episodes) bootstrap
 interval, which carries the seed-to-seed variation that the pooled Wilson interval leaves out; the
 paired differences are then bootstrapped the same way. Every cell evaluates its last checkpoint,
-never the best of several evaluations. Writes ``report.md``, ``report.json`` and ``success.png``
+never the best of several evaluations. Where the cells of one task and demo count trained on
+different recordings of the same demo seeds (their content fingerprints differ), the report names
+them under "Demo recordings". Writes ``report.md``, ``report.json`` and ``success.png``
 into the results directory; where a task has cells at more than one budget, also
 ``success_vs_steps.png``, and where cells carry their training's loss curve, ``train_loss.png``.
 """
