@@ -541,6 +541,54 @@ def test_cells_on_another_recording_of_the_demos_are_flagged(tmp_path):
     assert summary["demo_recordings"] == [] and "## Demo recordings" not in (tmp_path / "report.md").read_text()
 
 
+def test_one_training_seed_on_two_recordings_is_two_trainings(tmp_path):
+    """A method trained at seed 0 on the AMD recording and again on the Intel one: two trainings
+    (both counted, labelled by recording), not the same training twice; each is paired with the
+    other method's training on the same recording, else on the same CPU make, else the only one
+    left; the same training twice is still refused."""
+
+    def cell(method, seed, rgbd, processor, successes):
+        c = _fake_cell(method, 2400, successes, seed=seed)
+        c["grid"].update(num_demos=50, demo_seed=0)
+        c["data_fingerprint"] = {"demos_rgbd": rgbd, "demos_pointclouds": rgbd[::-1], "fingerprint_of": "table content"}
+        c["machine"] = {"processor": processor}
+        return c
+
+    amd, intel = "AMD EPYC 7B13", "Intel(R) Xeon(R) Processor"
+    cells = {
+        "ddpm_s0_amd": cell("ddpm", 0, "aaaaaaaaaa", amd, [True, True, False, False]),
+        "ddpm_s0_intel": cell("ddpm", 0, "bbbbbbbbbb", intel, [False, False, False, False]),
+        "trajfm_s0": cell("trajfm", 0, "aaaaaaaaaa", amd, [False, False, False, False]),
+        "trajfm_s1": cell("trajfm", 1, "bbbbbbbbbb", intel, [True, True, True, True]),
+        "ddpm_s1": cell("ddpm", 1, "aaaaaaaaaa", amd, [True, False, False, False]),
+        "cfm_s0": cell("consistency_fm", 0, "cccccccccc", amd, [True, True, True, True]),
+    }
+    for name, c in cells.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(c))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    rows = {r["method"]: r for r in summary["rows"]}
+    ddpm = rows["ddpm"]
+    assert ddpm["episodes"] == 12 and ddpm["successes"] == 3
+    assert ddpm["trainings"] == ["0 (demos aaaaaaaa)", "0 (demos bbbbbbbb)", "1"]
+    assert ddpm["success_pct_by_seed"] == {"0 (demos aaaaaaaa)": 50.0, "0 (demos bbbbbbbb)": 0.0, "1": 25.0}
+    pairs = {(p["a"], p["b"]): p for p in summary["pairs"]}
+    # trajfm seed 0 meets ddpm seed 0 on its own recording (0 - 50), seed 1 the only ddpm seed 1
+    # (100 - 25, across recordings): 8 pairs, mean (-2 + 3) / 8
+    d = pairs[("trajfm", "ddpm")]
+    assert d["minus_this_success_pct"]["n_pairs"] == 8
+    assert d["minus_this_success_pct"]["mean"] == pytest.approx(100 * (-2 + 3) / 8)
+    assert d["trainings_paired"] == {"0": "0 (demos aaaaaaaa)", "1": "1"}
+    # consistency_fm's seed 0 is on a third recording: the AMD ddpm training (same CPU make) is its partner
+    c = pairs[("consistency_fm", "ddpm")]
+    assert c["minus_this_success_pct"]["n_pairs"] == 4 and c["minus_this_success_pct"]["mean"] == pytest.approx(50.0)
+    text = (tmp_path / "report.md").read_text()
+    assert "| 2 (3 trainings) | 12 |" in text and "50 (seed 0 (demos aaaaaaaa)), 0 (seed 0 (demos bbbbbbbb)), 25" in text
+    # the same training (same seed, same recording) in two files is still counted once, refused
+    (tmp_path / "ddpm_s0_amd_again.json").write_text(json.dumps(cells["ddpm_s0_amd"]))
+    with pytest.raises(ValueError, match=r"two results for .*method=ddpm .*seed=0 .*recording aaaaaaaaaa"):
+        report.summarise(report.load_cells(tmp_path))
+
+
 def test_single_budget_report_draws_no_budget_curve(tmp_path):
     (tmp_path / "a.json").write_text(json.dumps(_fake_cell("trajfm", 800, [True, False], curve=False)))
     report.run(report.ReportConfig(results_dir=tmp_path))

@@ -105,29 +105,49 @@ def _several_demo_sets(rows: list[dict]) -> bool:
     return len({(r["num_demos"], r["demo_seed"]) for r in rows}) > 1
 
 
+def _recording(cell: dict) -> str:
+    """The demos a cell trained on, as their rgbd fingerprint (content or, before 2026-12-17,
+    bytes): two cells of one training seed on different recordings are different trainings."""
+    return str((cell.get("data_fingerprint") or {}).get("demos_rgbd") or "?")
+
+
+def _replicate_labels(members: list[dict]) -> list[str]:
+    """A label per cell of a row naming its training: the training seed, and where the row has
+    that seed on several recordings of the demos (e.g. re-recorded on another CPU), the seed with
+    the recording's first 8 characters, ``"0 (demos 33ca8324)"``."""
+    recordings: dict[int, set[str]] = defaultdict(set)
+    for c in members:
+        recordings[c["cell"]["seed"]].add(_recording(c))
+    return [str(c["cell"]["seed"]) if len(recordings[c["cell"]["seed"]]) == 1
+            else f"{c['cell']['seed']} (demos {_recording(c)[:8]})" for c in members]  # fmt: skip
+
+
 def summarise(cells: list[dict]) -> dict:
     groups: dict[tuple, list[dict]] = defaultdict(list)
     seen: dict[tuple, str] = {}
     for cell in cells:
-        ident = (*_key(cell), cell["cell"]["seed"])
+        ident = (*_key(cell), cell["cell"]["seed"], _recording(cell))
         if ident in seen:  # the same training evaluated twice would count its episodes twice
             raise ValueError(
                 f"two results for task={ident[0]} method={ident[1]} steps={ident[2]}"
-                f"{'' if ident[2] == ident[3] else f' (of {ident[3]})'} seed={ident[5]} demos={ident[4][0]}: "
-                f"{seen[ident]} and {cell.get('_path', '?')}; keep one of them out of the report"
+                f"{'' if ident[2] == ident[3] else f' (of {ident[3]})'} seed={ident[5]} demos={ident[4][0]} "
+                f"(recording {ident[6]}): {seen[ident]} and {cell.get('_path', '?')}; keep one of them out of the report"
             )
         seen[ident] = cell.get("_path", "?")
         groups[_key(cell)].append(cell)
     rows = {}
     for (task, method, steps, run_steps, demos), members in sorted(groups.items()):
-        episodes = [(c["cell"]["seed"], e) for c in members for e in c["episodes"]]
+        members = sorted(members, key=lambda c: (c["cell"]["seed"], _recording(c)))
+        labels = _replicate_labels(members)
+        episodes = [(label, e) for label, c in zip(labels, members) for e in c["episodes"]]
         n = len(episodes)
         k = sum(e["success"] for _, e in episodes)
         low, high = wilson_interval(k, n)
         rewards = [e["sum_reward"] for _, e in episodes]
         r_low, r_high = bootstrap_mean_interval(rewards)
         row = {
-            "task": task, "method": method, "training_seeds": sorted(c["cell"]["seed"] for c in members),
+            "task": task, "method": method, "training_seeds": [c["cell"]["seed"] for c in members],
+            "trainings": labels,
             "episodes": n, "successes": k, "success_pct": 100 * k / n,
             "success_ci_pct": [100 * low, 100 * high],
             "reward_mean": sum(rewards) / n, "reward_ci": [r_low, r_high],
@@ -136,14 +156,14 @@ def summarise(cells: list[dict]) -> dict:
             "run_steps": run_steps,  # > train_steps: an intermediate checkpoint of a longer run
             "num_demos": demos[0], "demo_seed": demos[1],
             "train_s": [c["wall_clock_s"].get("train_s") for c in members],
-            "train_curves": {str(c["cell"]["seed"]): c["train_curve"] for c in members if c.get("train_curve")},
+            "train_curves": {label: c["train_curve"] for label, c in zip(labels, members) if c.get("train_curve")},
         }  # fmt: skip
-        by_seed: dict[int, list[float]] = defaultdict(list)
-        for seed, e in episodes:
-            by_seed[seed].append(float(e["success"]))
-        row["success_pct_by_seed"] = {str(seed): 100 * sum(v) / len(v) for seed, v in sorted(by_seed.items())}
+        by_seed: dict[str, list[float]] = {label: [] for label in labels}
+        for label, e in episodes:
+            by_seed[label].append(float(e["success"]))
+        row["success_pct_by_seed"] = {label: 100 * sum(v) / len(v) for label, v in by_seed.items() if v}
         if len(by_seed) > 1:
-            c_low, c_high = cluster_bootstrap_mean_interval([by_seed[s] for s in sorted(by_seed)])
+            c_low, c_high = cluster_bootstrap_mean_interval([v for v in by_seed.values() if v])
             row["success_ci_seeds_pct"] = [100 * c_low, 100 * c_high]
         if all("s1_success" in e for _, e in episodes):
             s1 = sum(e["s1_success"] for _, e in episodes)
@@ -152,7 +172,9 @@ def summarise(cells: list[dict]) -> dict:
         if all("progress" in e for _, e in episodes):  # FR3 cells since the env's graded reward
             progress = [e["progress"] for _, e in episodes]
             row.update(progress_mean=sum(progress) / n, progress_ci=list(bootstrap_mean_interval(progress)))
-        row["_by_episode"] = {(seed, e["seed"]): e for seed, e in episodes}
+        row["_by_episode"] = {(label, e["seed"]): e for label, e in episodes}
+        row["_trainings"] = {label: (c["cell"]["seed"], _recording(c), (c.get("machine") or {}).get("processor"))
+                             for label, c in zip(labels, members)}  # fmt: skip
         rows[(task, method, steps, run_steps, demos)] = row
     pairs = []
     for (task, steps, run_steps, demos), members in _by_budget(rows).items():
@@ -176,7 +198,7 @@ def summarise(cells: list[dict]) -> dict:
                 if compared:
                     budget_pairs.append({"task": task, "method": method, "a": _budget(a), "b": _budget(b), **compared})
     for row in rows.values():
-        del row["_by_episode"]
+        del row["_by_episode"], row["_trainings"]
     return {"rows": list(rows.values()), "pairs": pairs, "budget_pairs": budget_pairs,
             "demo_recordings": demo_recordings(cells)}  # fmt: skip
 
@@ -249,12 +271,39 @@ def _by_method(rows: dict) -> dict[tuple[str, str], list[dict]]:
     return {k: v for k, v in sorted(out.items()) if len(v) > 1}
 
 
+def match_trainings(a: dict, b: dict) -> dict[str, str]:
+    """Which training of row ``b`` each training of row ``a`` is paired with: the one of the same
+    training seed, and where a row has that seed on several recordings of the demos, the one on
+    the same recording, else on the same CPU make, else the only one left on each side (a
+    training with no unambiguous partner stays unpaired). Keys and values are the rows'
+    ``trainings`` labels."""
+    out: dict[str, str] = {}
+    seeds = {t[0] for t in a["_trainings"].values()} & {t[0] for t in b["_trainings"].values()}
+    criteria = (lambda x, y: x[1] == y[1], lambda x, y: x[2] is not None and x[2] == y[2], lambda x, y: True)
+    for seed in sorted(seeds):
+        left_a = {la: t for la, t in a["_trainings"].items() if t[0] == seed}
+        left_b = {lb: t for lb, t in b["_trainings"].items() if t[0] == seed}
+        for same in criteria:
+            for la in sorted(left_a):  # pair la only where neither side has a second candidate
+                partners = [lb for lb in left_b if same(left_a[la], left_b[lb])]
+                if len(partners) == 1 and [o for o in left_a if same(left_a[o], left_b[partners[0]])] == [la]:
+                    out[la] = partners[0]
+            left_a = {la: t for la, t in left_a.items() if la not in out}
+            left_b = {lb: t for lb, t in left_b.items() if lb not in out.values()}
+    return out
+
+
 def _compare(a: dict, b: dict) -> dict:
     """``a`` against ``b`` on the (training seed, evaluation seed) episodes both have, clustered
-    by training seed: success difference (and S1, progress where both have them) in points, and
-    the ratio of mean rewards (``a / b``; the comparison item 4 of the protocol asks for, since
-    MetaWorld v3's reward scale is not the paper's v2 one). Empty if they share no episode."""
-    shared = set(a["_by_episode"]) & set(b["_by_episode"])
+    by training seed (trainings paired by :func:`match_trainings`): success difference (and S1,
+    progress where both have them) in points, and the ratio of mean rewards (``a / b``; the
+    comparison item 4 of the protocol asks for, since MetaWorld v3's reward scale is not the
+    paper's v2 one). Empty if they share no episode."""
+    match = match_trainings(a, b)
+    b_eps = {(la, ev): b["_by_episode"][(lb, ev)] for la, lb in match.items()
+             for (label, ev) in b["_by_episode"] if label == lb}  # fmt: skip
+    a_eps = {key: e for key, e in a["_by_episode"].items() if key[0] in match}
+    shared = set(a_eps) & set(b_eps)
     if not shared:
         return {}
     outcomes = {"success": "minus_this_success_pct"}
@@ -264,15 +313,17 @@ def _compare(a: dict, b: dict) -> dict:
         outcomes["progress"] = "minus_this_progress_pct"  # in points of progress, x 100
     out = {}
     for outcome, name in outcomes.items():
-        x = {key: float(e[outcome]) for key, e in a["_by_episode"].items()}
-        y = {key: float(e[outcome]) for key, e in b["_by_episode"].items()}
+        x = {key: float(e[outcome]) for key, e in a_eps.items()}
+        y = {key: float(e[outcome]) for key, e in b_eps.items()}
         d = paired_difference(x, y, cluster=lambda key: key[0])
         out[name] = {k: (v if k.startswith("n_") else 100 * v) for k, v in d.items()}
-    x = {key: e["sum_reward"] for key, e in a["_by_episode"].items()}
-    y = {key: e["sum_reward"] for key, e in b["_by_episode"].items()}
+    x = {key: e["sum_reward"] for key, e in a_eps.items()}
+    y = {key: e["sum_reward"] for key, e in b_eps.items()}
     ratio = paired_ratio_of_means(x, y, cluster=lambda key: key[0])
     if ratio is not None:
         out["over_this_reward_ratio"] = ratio
+    if any(a["_trainings"][la][1] != b["_trainings"][lb][1] for la, lb in match.items()):
+        out["trainings_paired"] = {la: lb for la, lb in sorted(match.items())}
     return out
 
 
@@ -330,6 +381,12 @@ def _pairs_table(pairs: list[dict], head: list[str], first_cols) -> str:
     return "\n".join(lines)
 
 
+def _seeds_label(row: dict) -> str:
+    """How many training seeds, and how many trainings where a seed ran on several recordings."""
+    seeds, trainings = len(set(row["training_seeds"])), len(row["training_seeds"])
+    return str(seeds) if seeds == trainings else f"{seeds} ({trainings} trainings)"
+
+
 def format_markdown(summary: dict) -> str:
     """The report's table. The per-seed column appears when some row has several training seeds,
     the demos column when rows trained on different sets of demos, the S1 columns when some task
@@ -352,10 +409,11 @@ def format_markdown(summary: dict) -> str:
     for r in rows:
         minutes = ", ".join("?" if t is None else f"{t / 60:.1f}" for t in r["train_s"])
         cols = [r["task"], r["method"], _steps_label(r), *([_demos_label(r)] if demos else []), minutes,
-                str(len(r["training_seeds"])), str(r["episodes"]),
+                _seeds_label(r), str(r["episodes"]),
                 f"{r['success_pct']:.0f} [{r['success_ci_pct'][0]:.0f}, {r['success_ci_pct'][1]:.0f}]"]  # fmt: skip
         if seeds:
-            per_seed = ", ".join(f"{v:.0f}" for v in r["success_pct_by_seed"].values())
+            per_seed = ", ".join(f"{v:.0f}" if label.isdigit() else f"{v:.0f} (seed {label})"
+                                 for label, v in r["success_pct_by_seed"].items())  # fmt: skip
             ci = r.get("success_ci_seeds_pct")
             cols.append(per_seed + (f" [{ci[0]:.0f}, {ci[1]:.0f}]" if ci else ""))
         if phases:
