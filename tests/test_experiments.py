@@ -582,7 +582,7 @@ def test_one_training_seed_on_two_recordings_is_two_trainings(tmp_path):
     c = pairs[("consistency_fm", "ddpm")]
     assert c["minus_this_success_pct"]["n_pairs"] == 4 and c["minus_this_success_pct"]["mean"] == pytest.approx(50.0)
     text = (tmp_path / "report.md").read_text()
-    assert "| 2 (3 trainings) | 12 |" in text and "50 (seed 0 (demos aaaaaaaa)), 0 (seed 0 (demos bbbbbbbb)), 25" in text
+    assert "| 2 (3 trainings) | 12 |" in text and "50 (seed 0, demos aaaaaaaa), 0 (seed 0, demos bbbbbbbb), 25" in text
     # the same training (same seed, same recording) in two files is still counted once, refused
     (tmp_path / "ddpm_s0_amd_again.json").write_text(json.dumps(cells["ddpm_s0_amd"]))
     with pytest.raises(ValueError, match=r"two results for .*method=ddpm .*seed=0 .*recording aaaaaaaaaa"):

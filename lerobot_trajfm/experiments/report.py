@@ -412,7 +412,7 @@ def format_markdown(summary: dict) -> str:
                 _seeds_label(r), str(r["episodes"]),
                 f"{r['success_pct']:.0f} [{r['success_ci_pct'][0]:.0f}, {r['success_ci_pct'][1]:.0f}]"]  # fmt: skip
         if seeds:
-            per_seed = ", ".join(f"{v:.0f}" if label.isdigit() else f"{v:.0f} (seed {label})"
+            per_seed = ", ".join(f"{v:.0f}" if label.isdigit() else f"{v:.0f} (seed {label.replace(' (', ', ')[:-1]})"
                                  for label, v in r["success_pct_by_seed"].items())  # fmt: skip
             ci = r.get("success_ci_seeds_pct")
             cols.append(per_seed + (f" [{ci[0]:.0f}, {ci[1]:.0f}]" if ci else ""))
