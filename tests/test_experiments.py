@@ -219,6 +219,16 @@ def test_paper_size_overrides_get_their_own_clouds_and_trainings(tmp_path):
                                              num_points=512, aux_batch_fraction=1.0))  # fmt: skip
 
 
+def test_seeds_override_the_grids_training_seeds_and_move_the_ablations():
+    status = harness.run(harness.ExperimentConfig(grid="fr3_long_horizon_cpu", seeds=[3, 1], dry_run=True))
+    assert "microwave-kettle__ddpm__seed3" in status and "microwave-kettle__trajfm__seed1" in status
+    assert not any("seed0" in name or "seed2" in name for name in status)
+    assert "microwave-kettle__no_vel__seed3" in status and "microwave-kettle__no_vel__seed1" not in status
+    for bad in ([], [1, 1], [-1]):
+        with pytest.raises(ValueError, match=r"--seeds must be distinct training seeds >= 0"):
+            harness.run(harness.ExperimentConfig(grid="fr3_long_horizon_cpu", seeds=bad, dry_run=True))
+
+
 def test_eval_checkpoints_add_cells_and_save_what_they_evaluate():
     spec = replace(harness.GRIDS["fr3_long_horizon_cpu"], steps=2400, eval_checkpoints=(1600, 800))
     names = [c.name for c in harness.grid_cells(spec) if c.method == "trajfm" and c.seed == 0]

@@ -186,6 +186,9 @@ class ExperimentConfig:
     # The grid's methods instead of its own (None: the grid's), e.g. '[trajfm@rk4_1,trajfm@euler_4]'
     # for the closed-loop NFE study on the grid's trainings (same work_dir: trainings are reused).
     methods: list[str] | None = None
+    # Training seeds instead of the grid's (None: the grid's), e.g. '[3,4]' to add seeds to a grid;
+    # the ablations run at the first of them.
+    seeds: list[int] | None = None
     # Also evaluate these intermediate checkpoints of each method's training (None: the grid's),
     # e.g. '[800,1600]' with --steps=2400: success vs training time along one run.
     eval_checkpoints: list[int] | None = None
@@ -205,6 +208,8 @@ def check_spec(spec: GridSpec) -> None:
     for name in ("num_demos", "steps", "batch_size", "eval_episodes", "num_points"):
         if getattr(spec, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(spec, name)}")
+    if not spec.seeds or len(set(spec.seeds)) != len(spec.seeds) or any(s < 0 for s in spec.seeds):
+        raise ValueError(f"--seeds must be distinct training seeds >= 0, at least one, got {list(spec.seeds)}")
     if not 0 < spec.aux_batch_fraction <= 1:
         raise ValueError(f"--aux_batch_fraction must lie in (0, 1], got {spec.aux_batch_fraction}")
     bad = [c for c in spec.eval_checkpoints if not 0 < c < spec.steps]
@@ -654,6 +659,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
         "steps": cfg.steps, "num_demos": cfg.num_demos, "batch_size": cfg.batch_size, "preset": cfg.preset,
         "num_points": cfg.num_points, "aux_batch_fraction": cfg.aux_batch_fraction, "eval_episodes": cfg.eval_episodes,
         "methods": None if cfg.methods is None else tuple(cfg.methods),
+        "seeds": None if cfg.seeds is None else tuple(cfg.seeds),
         "eval_checkpoints": None if cfg.eval_checkpoints is None else tuple(cfg.eval_checkpoints),
     }  # fmt: skip
     overrides = {k: v for k, v in overrides.items() if v is not None}
