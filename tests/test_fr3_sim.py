@@ -388,6 +388,25 @@ def test_lerobot_eval_on_fr3_kitchen_rgbd(checkpoint):
     assert list((tmp / "eval" / "videos").rglob("*.mp4"))
 
 
+def test_async_envs_give_the_same_episodes_as_one_process(checkpoint):
+    """lerobot-eval with the environments in worker processes (``--eval.use_async_envs=true``, the
+    harness's ``--eval_async_envs``) evaluates the same episodes as one process: the same seeds, the
+    same policy noise, so the same per-episode rewards to the last bit."""
+    tmp, ckpt = checkpoint
+    metrics = {}
+    for use_async in ("false", "true"):
+        out = tmp / f"eval_async_{use_async}"
+        run_cli("lerobot-eval", f"--policy.path={ckpt}", "--policy.num_inference_steps=2", "--env.type=fr3_kitchen_rgbd",
+                "--env.episode_length=16", "--eval.n_episodes=2", "--eval.batch_size=2", "--seed=100000",
+                f"--eval.use_async_envs={use_async}", "--policy.device=cpu", f"--output_dir={out}", cwd=tmp)  # fmt: skip
+        m = json.loads((out / "eval_info.json").read_text())["per_task"][0]["metrics"]
+        metrics[use_async] = {k: m[k] for k in ("sum_rewards", "max_rewards", "successes")}
+    assert len(metrics["false"]["sum_rewards"]) == 2
+    # two different initial states (a comparison of two equal episodes could not tell envs apart)
+    assert metrics["false"]["sum_rewards"][0] != metrics["false"]["sum_rewards"][1]
+    assert metrics["true"] == metrics["false"]
+
+
 def test_lerobot_rollout_with_the_sim_backend(checkpoint):
     tmp, ckpt = checkpoint
     report = tmp / "sim_report.json"

@@ -193,6 +193,9 @@ class ExperimentConfig:
     # e.g. '[800,1600]' with --steps=2400: success vs training time along one run.
     eval_checkpoints: list[int] | None = None
     device: str = "cpu"
+    # Step each evaluation's environments in worker processes (LeRobot's --eval.use_async_envs):
+    # the same episodes and results, rendered in parallel. Off: one process, as every committed cell ran.
+    eval_async_envs: bool = False
     dry_run: bool = False  # list the cells and whether they are finished, run nothing
     # Finished cells with fewer evaluation episodes than --eval_episodes get the missing ones (the
     # next seeds) from their kept checkpoint, appended to their JSON (grow_cell); without it such a
@@ -435,11 +438,11 @@ def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> 
 
 
 def evaluate(
-    spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: str, first: int = 0
+    spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: str, first: int = 0, async_envs: bool = False
 ) -> tuple[dict, float, list[str]]:
     """``lerobot-eval`` of ``checkpoint`` on the cell's episodes from the ``first``-th on (seeds
     ``eval_seed + first``, ...): all of them by default; ``first > 0`` adds episodes to a cell
-    (:func:`grow_cell`)."""
+    (:func:`grow_cell`). ``async_envs`` steps the environments in worker processes."""
     from ..scripts.main_job import is_fr3_kitchen_task
 
     fr3 = is_fr3_kitchen_task(cell.task)
@@ -448,7 +451,7 @@ def evaluate(
     cmd = [
         _bin("lerobot-eval"), f"--policy.path={checkpoint}", f"--policy.device={device}", *env_args,
         f"--eval.n_episodes={n}", f"--eval.batch_size={min(spec.eval_batch_size, n)}",
-        "--eval.use_async_envs=false", f"--seed={spec.eval_seed + first}",
+        f"--eval.use_async_envs={str(async_envs).lower()}", f"--seed={spec.eval_seed + first}",
         *method_flags(cell.method)[1], *spec.extra_eval_args,
     ]  # fmt: skip
     # One directory (and log) per distinct evaluation, so cells of other budgets or grids that share
@@ -536,7 +539,7 @@ def data_fingerprint(data: Path, clouds: str = "demos_pointclouds") -> dict[str,
     return out
 
 
-def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str) -> dict:
+def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str, async_envs: bool = False) -> dict:
     from ..scripts.benchmark import machine
 
     from ..scripts.main_job import kept_demo_seeds
@@ -552,7 +555,7 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str)
             raise FileNotFoundError(f"{cell.name}: its training saved no checkpoint at step {cell.checkpoint}: {checkpoint}")
         # steps cost the same throughout a run: the wall-clock up to this checkpoint, pro rata
         train_s = None if train_s is None else train_s * cell.checkpoint / spec.steps
-    evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device)
+    evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device, async_envs=async_envs)
     demo_seeds = kept_demo_seeds(clouds.parent / "demos_rgbd", cell.task)
     eval_seeds = [e["seed"] for e in evaluation["episodes"]]
     result = {
@@ -589,7 +592,9 @@ def _evaluation_record(result: dict) -> dict:
             "overall": result["overall"]}  # fmt: skip
 
 
-def grow_cell(spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: Path, device: str) -> dict:
+def grow_cell(
+    spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: Path, device: str, async_envs: bool = False
+) -> dict:
     """A finished cell with fewer evaluation episodes than ``cell.eval_episodes``, given the missing
     ones: its kept checkpoint evaluated on the next seeds (``eval_seed + n``, ...), the episodes
     appended, the summaries (``overall``, ``held_out``, eval wall-clock) redone over all of them, and
@@ -628,7 +633,9 @@ def grow_cell(spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: P
             "training never finished here); rerun the cell into another --results_dir instead"
         )
     commit = git_commit()
-    evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device, first=len(have))
+    evaluation, eval_s, eval_cmd = evaluate(
+        spec, cell, checkpoint, work, device, first=len(have), async_envs=async_envs
+    )
     from ..scripts.benchmark import machine
 
     added = {"episodes": evaluation["episodes"], "wall_clock_s": {"eval_s": eval_s}, "commands": {"eval": eval_cmd},
@@ -695,7 +702,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
                 continue
             logger.info("[%d/%d] %s: %d episodes, adding %d ...", i, len(cells), cell.name, have,
                         cell.eval_episodes - have)  # fmt: skip
-            result = grow_cell(spec, cell, recorded, results, work, cfg.device)
+            result = grow_cell(spec, cell, recorded, results, work, cfg.device, cfg.eval_async_envs)
             successes = sum(e["success"] for e in result["episodes"])
             logger.info("[%d/%d] %s: %d/%d successes", i, len(cells), cell.name, successes, len(result["episodes"]))
             status[cell.name] = "grew"
@@ -708,7 +715,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
             status[cell.name] = "to do"
             continue
         logger.info("[%d/%d] %s ...", i, len(cells), cell.name)
-        result = run_cell(spec, cell, results, work, cfg.device)
+        result = run_cell(spec, cell, results, work, cfg.device, cfg.eval_async_envs)
         successes = sum(e["success"] for e in result["episodes"])
         logger.info("[%d/%d] %s: %d/%d successes", i, len(cells), cell.name, successes, len(result["episodes"]))
         status[cell.name] = "ran"
