@@ -194,7 +194,8 @@ class ExperimentConfig:
     eval_checkpoints: list[int] | None = None
     device: str = "cpu"
     # Step each evaluation's environments in worker processes (LeRobot's --eval.use_async_envs):
-    # the same episodes and results, rendered in parallel. Off: one process, as every committed cell ran.
+    # the same episodes and results. On 2 cores it paid off on full 400-step FR3 episodes only
+    # (~1.4x, docs/results.md); off: one process, as every committed cell ran.
     eval_async_envs: bool = False
     dry_run: bool = False  # list the cells and whether they are finished, run nothing
     # Finished cells with fewer evaluation episodes than --eval_episodes get the missing ones (the
