@@ -739,7 +739,12 @@ def test_growing_a_cell_adds_only_the_missing_episodes(tmp_path, monkeypatch):
     assert grown["held_out"]["eval_initial_states"] == 5
     # grown cells count as finished at their new size, and can grow again
     assert harness.run(grow) == {name: "finished earlier"} and len(runs) == 3
-    assert harness.run(replace(grow, eval_episodes=6)) == {name: "grew"}
+    # how an evaluation runs reaches lerobot-eval: one process and observation-frame videos by
+    # default, the flags' values when given
+    assert {"--eval.use_async_envs=false", "--env.video_from_observation=true"} <= set(runs[1])
+    grow_other = replace(grow, eval_episodes=6, eval_async_envs=True, eval_video_from_observation=False)
+    assert harness.run(grow_other) == {name: "grew"}
+    assert {"--eval.use_async_envs=true", "--env.video_from_observation=false"} <= set(runs[-1])
     again = json.loads((results / f"{name}.json").read_text())
     assert [(r["first_seed"], r["episodes"]) for r in again["evaluations"]] == [(100000, 2), (100002, 3), (100005, 1)]
     with pytest.raises(ValueError, match="eval_episodes: recorded 6, asked 3"):  # never shrinks

@@ -407,6 +407,33 @@ def test_async_envs_give_the_same_episodes_as_one_process(checkpoint):
     assert metrics["true"] == metrics["false"]
 
 
+def test_videos_from_the_observation_give_the_same_episodes(checkpoint):
+    """``--env.video_from_observation=true`` (the harness's default) films the observation's
+    agentview frame (96 x 128) instead of rendering 256 x 256 frames, and lerobot-eval evaluates the
+    same episodes either way, to the last bit."""
+    import av
+
+    tmp, ckpt = checkpoint
+    metrics, sizes = {}, {}
+    for flag in ("false", "true"):
+        out = tmp / f"eval_video_{flag}"
+        run_cli("lerobot-eval", f"--policy.path={ckpt}", "--policy.num_inference_steps=2", "--env.type=fr3_kitchen_rgbd",
+                "--env.episode_length=16", "--eval.n_episodes=2", "--eval.batch_size=2", "--seed=100000",
+                f"--env.video_from_observation={flag}", "--eval.use_async_envs=false", "--policy.device=cpu",
+                f"--output_dir={out}", cwd=tmp)  # fmt: skip
+        m = json.loads((out / "eval_info.json").read_text())["per_task"][0]["metrics"]
+        metrics[flag] = {k: m[k] for k in ("sum_rewards", "max_rewards", "successes")}
+        videos = sorted((out / "videos").rglob("*.mp4"))
+        assert len(videos) == 2, videos
+        with av.open(str(videos[0])) as container:
+            stream = container.streams.video[0]
+            sizes[flag] = (stream.codec_context.height, stream.codec_context.width, stream.frames)
+    assert metrics["false"]["sum_rewards"][0] != metrics["false"]["sum_rewards"][1]  # episodes that differ
+    assert metrics["true"] == metrics["false"]
+    assert sizes["false"][:2] == (256, 256) and sizes["true"][:2] == (96, 128)
+    assert sizes["true"][2] == sizes["false"][2] > 1  # a frame per step either way
+
+
 def test_lerobot_rollout_with_the_sim_backend(checkpoint):
     tmp, ckpt = checkpoint
     report = tmp / "sim_report.json"

@@ -339,3 +339,35 @@ def test_train_then_lerobot_eval_on_metaworld_rgbd(clouds, tmp_path):
     overall = info["overall"]
     assert {"pc_success", "avg_sum_reward"} <= set(overall) and overall["n_episodes"] == 2
     assert list(out.rglob("*.mp4")), "no evaluation video written"
+
+
+def test_video_from_observation_films_the_observation_and_changes_nothing_else():
+    """``video_from_observation``: render() hands lerobot-eval the observation's first-camera frame
+    (no extra render) instead of a ``visualization_size`` one, and the episode is the same with
+    either: rendering a video frame leaves the simulation as it was."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    envs = {flag: MetaworldRGBDEnv("drawer-open-v3", image_size=IMAGE, visualization_size=48, video_from_observation=flag)
+            for flag in (False, True)}  # fmt: skip
+    expert = ENV_POLICY_MAP["drawer-open-v3"]()
+    try:
+        obs = {flag: env.reset(seed=3)[0] for flag, env in envs.items()}
+        start = envs[False].last_raw_obs[:3].copy()  # the hand's position
+        for step in range(12):
+            for flag, env in envs.items():
+                frame = env.render()
+                if flag:
+                    assert frame is obs[flag]["pixels"]["corner2"]  # the observation's own array
+                else:
+                    assert frame.shape == (48, 48, 3) and frame.dtype == np.uint8
+            for key in ("agent_pos", "images.corner2_depth", "images.gripperPOV_depth"):
+                assert np.array_equal(obs[False][key], obs[True][key]), (step, key)
+            for cam in ("corner2", "gripperPOV"):
+                assert np.array_equal(obs[False]["pixels"][cam], obs[True]["pixels"][cam]), (step, cam)
+            action = expert.get_action(envs[False].last_raw_obs)
+            obs = {flag: env.step(action)[0] for flag, env in envs.items()}
+        assert envs[True]._vis_renderer is None  # no video renderer was ever made
+        assert np.linalg.norm(envs[False].last_raw_obs[:3] - start) > 1e-3  # the hand moved: frames differ
+    finally:
+        for env in envs.values():
+            env.close()

@@ -46,6 +46,10 @@ class MetaworldRGBDEnvConfig(EnvConfig):
             eye-in-hand view that moves with the gripper.
         image_size: square image size of every camera (DP3 uses 128).
         visualization_size: size of the frames lerobot-eval writes to its videos.
+        video_from_observation: the videos film the observation's first-camera colour frame (at
+            the camera's image size) instead of rendering a ``visualization_size`` frame per step,
+            which costs about as much as the observation's own renders on a CPU. The episodes and
+            results are the same either way.
         fast_render: shadows, reflections and multi-sampling off (~17 ms instead of ~100 ms
             per RGB-D pair at 128x128 measured here).
         episode_length: step limit per episode (MetaWorld's is 500).
@@ -60,6 +64,7 @@ class MetaworldRGBDEnvConfig(EnvConfig):
     cameras: list[str] = field(default_factory=lambda: ["corner2", "gripperPOV"])
     image_size: int = 128
     visualization_size: int = 256
+    video_from_observation: bool = False
     fast_render: bool = True
     episode_length: int = 500
     full_episodes: bool = False
@@ -86,6 +91,7 @@ class MetaworldRGBDEnvConfig(EnvConfig):
             "cameras": tuple(self.cameras),
             "image_size": self.image_size,
             "visualization_size": self.visualization_size,
+            "video_from_observation": self.video_from_observation,
             "fast_render": self.fast_render,
             "max_episode_steps": self.episode_length,
             "full_episodes": self.full_episodes,
@@ -107,6 +113,10 @@ class FR3KitchenRGBDEnvConfig(EnvConfig):
         cameras: ``agentview`` (static, D435-like) and ``eye_in_hand`` (D405-like, on the hand).
         image_height, image_width: camera image size (the recorder's default 96 x 128).
         visualization_size: size of the frames lerobot-eval writes to its videos.
+        video_from_observation: the videos film the observation's first-camera colour frame (at
+            the camera's image size) instead of rendering a ``visualization_size`` frame per step,
+            which costs about as much as the observation's own renders on a CPU. The episodes and
+            results are the same either way.
         episode_length: step limit at 20 Hz.
     """
 
@@ -116,6 +126,7 @@ class FR3KitchenRGBDEnvConfig(EnvConfig):
     image_height: int = 96
     image_width: int = 128
     visualization_size: int = 256
+    video_from_observation: bool = False
     fast_render: bool = True
     episode_length: int = 400
     features: dict[str, PolicyFeature] = field(default_factory=dict)
@@ -138,6 +149,7 @@ class FR3KitchenRGBDEnvConfig(EnvConfig):
             "image_height": self.image_height,
             "image_width": self.image_width,
             "visualization_size": self.visualization_size,
+            "video_from_observation": self.video_from_observation,
             "fast_render": self.fast_render,
             "max_episode_steps": self.episode_length,
         }

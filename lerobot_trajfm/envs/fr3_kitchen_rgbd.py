@@ -32,13 +32,16 @@ class FR3KitchenRGBDEnv(Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(self, task: str, cameras=("agentview", "eye_in_hand"), image_height: int = 96, image_width: int = 128,
-                 visualization_size: int = 256, fast_render: bool = True, max_episode_steps: int = 400):  # fmt: skip
+                 visualization_size: int = 256, fast_render: bool = True, max_episode_steps: int = 400,
+                 video_from_observation: bool = False):  # fmt: skip
         super().__init__()
         self.task = check_task(task)
         self.task_description = TASKS[task]
         self.cameras = tuple(cameras)
         self.render_mode = "rgb_array"
         self.visualization_size = visualization_size
+        self.video_from_observation = video_from_observation
+        self._last_frame: np.ndarray | None = None  # the observation's first-camera colour frame
         self._sim_kwargs = dict(image_height=image_height, image_width=image_width, fast_render=fast_render,
                                 max_steps=max_episode_steps)  # fmt: skip
         self._max_episode_steps = max_episode_steps
@@ -71,6 +74,7 @@ class FR3KitchenRGBDEnv(Env):
             obs["pixels"][c] = rgb
             obs[f"images.{c}_depth"] = (depth * 1000.0).astype(np.float32)[None]
             obs[f"camera_pose.{c}"] = sim.camera_pose(c).astype(np.float32)
+        self._last_frame = obs["pixels"][self.cameras[0]]
         return obs
 
     def reset(self, seed: int | None = None, options=None):
@@ -98,6 +102,10 @@ class FR3KitchenRGBDEnv(Env):
         return self._observation(), reward, terminated, truncated, info
 
     def render(self):
+        """The first camera's colour frame for lerobot-eval's videos: the last observation's (with
+        ``video_from_observation``) or a render at ``visualization_size``."""
+        if self.video_from_observation and self._last_frame is not None:
+            return self._last_frame
         sim = self._ensure_sim()
         return sim.render_view(self.cameras[0], self.visualization_size, self.visualization_size)
 

@@ -70,6 +70,7 @@ class MetaworldRGBDEnv(MetaworldEnv):
         fast_render: bool = True,
         max_episode_steps: int = 500,
         full_episodes: bool = False,
+        video_from_observation: bool = False,
     ):
         super().__init__(
             task=task,
@@ -92,6 +93,8 @@ class MetaworldRGBDEnv(MetaworldEnv):
         self._renderer = None
         self._vis_renderer = None
         self.last_raw_obs: np.ndarray | None = None
+        self.video_from_observation = video_from_observation
+        self._last_frame: np.ndarray | None = None  # the observation's first-camera colour frame
         h = w = image_size
         obs_spaces = {
             "pixels": spaces.Dict(
@@ -189,7 +192,10 @@ class MetaworldRGBDEnv(MetaworldEnv):
         return np.ascontiguousarray(rgb), np.ascontiguousarray(depth)
 
     def render(self) -> np.ndarray:
-        """The agent-view colour frame at visualization size (for lerobot-eval videos)."""
+        """The agent-view colour frame for lerobot-eval's videos: the last observation's (with
+        ``video_from_observation``) or a render at visualization size."""
+        if self.video_from_observation and self._last_frame is not None:
+            return self._last_frame
         self._ensure_env()
         if self._vis_renderer is None:
             self._vis_renderer = self._make_renderer(self.visualization_height, self.visualization_width)
@@ -207,6 +213,7 @@ class MetaworldRGBDEnv(MetaworldEnv):
             obs[f"images.{cam}_depth"] = (depth * 1000.0).astype(np.float32)[None]
             obs[f"camera_pose.{cam}"] = self.camera_pose(cam).astype(np.float32)
             obs[f"camera_intrinsics.{cam}"] = self._intrinsics[cam].astype(np.float32)
+        self._last_frame = obs["pixels"][self.cameras[0]]
         return obs
 
     def close(self):

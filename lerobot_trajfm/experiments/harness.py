@@ -150,6 +150,26 @@ GRIDS: dict[str, GridSpec] = {
 
 
 @dataclass(frozen=True)
+class EvalRuntime:
+    """How an evaluation runs, not what it measures: every setting here gives the same episodes and
+    results (tested), so cells evaluated either way compare as they are.
+
+    Args:
+        async_envs: step the environments in worker processes (LeRobot's ``--eval.use_async_envs``).
+        video_from_observation: lerobot-eval's videos film the observation's first-camera colour frame
+            (``--env.video_from_observation``, at the camera's image size) instead of rendering a
+            256 x 256 frame per step, which costs about as much as the observation's own renders.
+    """
+
+    async_envs: bool = False
+    video_from_observation: bool = True
+
+    def lerobot_eval_args(self) -> list[str]:
+        return [f"--eval.use_async_envs={str(self.async_envs).lower()}",
+                f"--env.video_from_observation={str(self.video_from_observation).lower()}"]  # fmt: skip
+
+
+@dataclass(frozen=True)
 class Cell:
     task: str
     method: str
@@ -197,6 +217,10 @@ class ExperimentConfig:
     # the same episodes and results. On 2 cores it paid off on full 400-step FR3 episodes only
     # (~1.4x, docs/results.md); off: one process, as every committed cell ran.
     eval_async_envs: bool = False
+    # lerobot-eval's videos reuse the observation's colour frame (96 x 128 on FR3, 128 x 128 on
+    # MetaWorld) instead of a 256 x 256 render per step: the same results, less evaluation time
+    # (EvalRuntime, docs/results.md); false: LeRobot's 256 x 256 videos, as cells before 2026-12-18.
+    eval_video_from_observation: bool = True
     dry_run: bool = False  # list the cells and whether they are finished, run nothing
     # Finished cells with fewer evaluation episodes than --eval_episodes get the missing ones (the
     # next seeds) from their kept checkpoint, appended to their JSON (grow_cell); without it such a
@@ -439,11 +463,12 @@ def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> 
 
 
 def evaluate(
-    spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: str, first: int = 0, async_envs: bool = False
+    spec: GridSpec, cell: Cell, checkpoint: Path, work: Path, device: str, first: int = 0,
+    runtime: EvalRuntime = EvalRuntime(),
 ) -> tuple[dict, float, list[str]]:
     """``lerobot-eval`` of ``checkpoint`` on the cell's episodes from the ``first``-th on (seeds
     ``eval_seed + first``, ...): all of them by default; ``first > 0`` adds episodes to a cell
-    (:func:`grow_cell`). ``async_envs`` steps the environments in worker processes."""
+    (:func:`grow_cell`). ``runtime``: how it runs (worker processes, video frames), not what it measures."""
     from ..scripts.main_job import is_fr3_kitchen_task
 
     fr3 = is_fr3_kitchen_task(cell.task)
@@ -452,7 +477,7 @@ def evaluate(
     cmd = [
         _bin("lerobot-eval"), f"--policy.path={checkpoint}", f"--policy.device={device}", *env_args,
         f"--eval.n_episodes={n}", f"--eval.batch_size={min(spec.eval_batch_size, n)}",
-        f"--eval.use_async_envs={str(async_envs).lower()}", f"--seed={spec.eval_seed + first}",
+        *runtime.lerobot_eval_args(), f"--seed={spec.eval_seed + first}",
         *method_flags(cell.method)[1], *spec.extra_eval_args,
     ]  # fmt: skip
     # One directory (and log) per distinct evaluation, so cells of other budgets or grids that share
@@ -540,7 +565,9 @@ def data_fingerprint(data: Path, clouds: str = "demos_pointclouds") -> dict[str,
     return out
 
 
-def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str, async_envs: bool = False) -> dict:
+def run_cell(
+    spec: GridSpec, cell: Cell, results: Path, work: Path, device: str, runtime: EvalRuntime = EvalRuntime()
+) -> dict:
     from ..scripts.benchmark import machine
 
     from ..scripts.main_job import kept_demo_seeds
@@ -556,7 +583,7 @@ def run_cell(spec: GridSpec, cell: Cell, results: Path, work: Path, device: str,
             raise FileNotFoundError(f"{cell.name}: its training saved no checkpoint at step {cell.checkpoint}: {checkpoint}")
         # steps cost the same throughout a run: the wall-clock up to this checkpoint, pro rata
         train_s = None if train_s is None else train_s * cell.checkpoint / spec.steps
-    evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device, async_envs=async_envs)
+    evaluation, eval_s, eval_cmd = evaluate(spec, cell, checkpoint, work, device, runtime=runtime)
     demo_seeds = kept_demo_seeds(clouds.parent / "demos_rgbd", cell.task)
     eval_seeds = [e["seed"] for e in evaluation["episodes"]]
     result = {
@@ -594,7 +621,8 @@ def _evaluation_record(result: dict) -> dict:
 
 
 def grow_cell(
-    spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: Path, device: str, async_envs: bool = False
+    spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: Path, device: str,
+    runtime: EvalRuntime = EvalRuntime(),
 ) -> dict:
     """A finished cell with fewer evaluation episodes than ``cell.eval_episodes``, given the missing
     ones: its kept checkpoint evaluated on the next seeds (``eval_seed + n``, ...), the episodes
@@ -635,7 +663,7 @@ def grow_cell(
         )
     commit = git_commit()
     evaluation, eval_s, eval_cmd = evaluate(
-        spec, cell, checkpoint, work, device, first=len(have), async_envs=async_envs
+        spec, cell, checkpoint, work, device, first=len(have), runtime=runtime
     )
     from ..scripts.benchmark import machine
 
@@ -692,6 +720,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
             "them side by side), or the recorded values to resume this one"
             + ("" if cfg.grow_eval else " (--grow_eval=true adds evaluation episodes to finished cells)") + "."
         )
+    runtime = EvalRuntime(cfg.eval_async_envs, cfg.eval_video_from_observation)
     status = {}
     for i, cell in enumerate(cells, 1):
         path = results / f"{cell.name}.json"
@@ -703,7 +732,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
                 continue
             logger.info("[%d/%d] %s: %d episodes, adding %d ...", i, len(cells), cell.name, have,
                         cell.eval_episodes - have)  # fmt: skip
-            result = grow_cell(spec, cell, recorded, results, work, cfg.device, cfg.eval_async_envs)
+            result = grow_cell(spec, cell, recorded, results, work, cfg.device, runtime)
             successes = sum(e["success"] for e in result["episodes"])
             logger.info("[%d/%d] %s: %d/%d successes", i, len(cells), cell.name, successes, len(result["episodes"]))
             status[cell.name] = "grew"
@@ -716,7 +745,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
             status[cell.name] = "to do"
             continue
         logger.info("[%d/%d] %s ...", i, len(cells), cell.name)
-        result = run_cell(spec, cell, results, work, cfg.device, cfg.eval_async_envs)
+        result = run_cell(spec, cell, results, work, cfg.device, runtime)
         successes = sum(e["success"] for e in result["episodes"])
         logger.info("[%d/%d] %s: %d/%d successes", i, len(cells), cell.name, successes, len(result["episodes"]))
         status[cell.name] = "ran"
