@@ -26,14 +26,15 @@ from gymnasium import Env, spaces
 
 from ..robots.embodiments import FRANKA_FR3
 from ..sim.fr3_kitchen import TASKS, FR3KitchenSim, check_task
+from .configs import DEFAULT_VISUALIZATION_SIZE
 
 
 class FR3KitchenRGBDEnv(Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(self, task: str, cameras=("agentview", "eye_in_hand"), image_height: int = 96, image_width: int = 128,
-                 visualization_size: int = 256, fast_render: bool = True, max_episode_steps: int = 400,
-                 video_from_observation: bool = False):  # fmt: skip
+                 visualization_size: int = DEFAULT_VISUALIZATION_SIZE, fast_render: bool = True,
+                 max_episode_steps: int = 400, video_from_observation: bool = False):  # fmt: skip
         super().__init__()
         self.task = check_task(task)
         self.task_description = TASKS[task]

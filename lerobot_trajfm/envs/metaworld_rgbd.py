@@ -33,6 +33,7 @@ from gymnasium import spaces  # noqa: E402
 from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, MetaworldEnv  # noqa: E402
 
 from ..geometry.pointcloud import intrinsics_from_fovy, opengl_to_opencv_pose, rotate_image_180  # noqa: E402
+from .configs import DEFAULT_VISUALIZATION_SIZE  # noqa: E402
 
 DEFAULT_CAMERAS = ("corner2", "gripperPOV")
 # Workspace box (world frame, metres) that keeps the drawer, objects and gripper of the
@@ -66,7 +67,7 @@ class MetaworldRGBDEnv(MetaworldEnv):
         task: str,
         cameras: tuple[str, ...] = DEFAULT_CAMERAS,
         image_size: int = 128,
-        visualization_size: int = 256,
+        visualization_size: int = DEFAULT_VISUALIZATION_SIZE,
         fast_render: bool = True,
         max_episode_steps: int = 500,
         full_episodes: bool = False,
