@@ -79,7 +79,8 @@ class RGBDEnvConfig(EnvConfig):
             if self.visualization_size <= 0:
                 raise ValueError(f"env.visualization_size must be positive, got {self.visualization_size}")
 
-    def _video_kwargs(self) -> dict:
+    def _shared_gym_kwargs(self) -> dict:
+        """The env arguments built from the shared fields (each subclass adds its own)."""
         return {
             "visualization_size": self.visualization_size or DEFAULT_VISUALIZATION_SIZE,
             "video_from_observation": self.video_from_observation,
@@ -133,7 +134,7 @@ class MetaworldRGBDEnvConfig(RGBDEnvConfig):
         return {
             "cameras": tuple(self.cameras),
             "image_size": self.image_size,
-            **self._video_kwargs(),
+            **self._shared_gym_kwargs(),
             "full_episodes": self.full_episodes,
         }
 
@@ -179,7 +180,7 @@ class FR3KitchenRGBDEnvConfig(RGBDEnvConfig):
             "cameras": tuple(self.cameras),
             "image_height": self.image_height,
             "image_width": self.image_width,
-            **self._video_kwargs(),
+            **self._shared_gym_kwargs(),
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):
