@@ -274,7 +274,7 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     prints = set()
     for name in status:
         cell = json.loads((results / f"{name}.json").read_text())
-        prints.add(tuple(sorted(cell["data_fingerprint"].items())))
+        prints.add(json.dumps(cell["data_fingerprint"], sort_keys=True))
         assert len(cell["episodes"]) == 2 and [e["seed"] for e in cell["episodes"]] == [100000, 100001]
         assert cell["checkpoint_evaluated"] == "last" and cell["wall_clock_s"]["eval_s"] > 0
         assert cell["versions"]["lerobot"] and cell["machine"]["cpus"]
@@ -286,12 +286,13 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     # both cells trained on the same demos: one fingerprint, of both tables; it changes with the
     # data, and not with the file's metadata (the HF writer's random fingerprint: a re-recording)
     assert len(prints) == 1
-    assert dict(next(iter(prints))).keys() == {"demos_rgbd", "demos_pointclouds", "fingerprint_of"}
+    assert json.loads(next(iter(prints))).keys() == {"demos_rgbd", "demos_pointclouds", "fingerprint_of", "demos_rgbd_columns"}
     data = next((work / "data").iterdir())  # the one task's demos
     clouds = harness._clouds_name(harness.GRIDS["smoke"])  # 64 points: demos_pointclouds_64pts
     fingerprint = lambda: harness.data_fingerprint(data, clouds)  # noqa: E731
     before = fingerprint()
-    assert before == dict(next(iter(prints)))
+    assert before == json.loads(next(iter(prints)))
+    columns_before = harness.column_fingerprints(data / clouds)
     path = next((data / clouds / "data").rglob("*.parquet"))
     saved = path.read_bytes()
     original = pq.read_table(path)
@@ -305,6 +306,12 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     pq.write_table(original.set_column(column, field, state), path)
     assert fingerprint()["demos_pointclouds"] != before["demos_pointclouds"]
     assert fingerprint()["demos_rgbd"] == before["demos_rgbd"]
+    # the column fingerprints say which column changed, and by how much its mean moved
+    columns_after = harness.column_fingerprints(data / clouds)
+    changed = [name for name in columns_before if columns_before[name]["sha256"] != columns_after[name]["sha256"]]
+    assert changed == ["observation.state"]
+    shift = [a - b for a, b in zip(columns_after["observation.state"]["mean"], columns_before["observation.state"]["mean"])]
+    assert shift == pytest.approx([1e-3] * len(shift), rel=1e-3, abs=1e-5)
     path.write_bytes(saved)
     with pytest.raises(FileNotFoundError, match="no frame tables"):  # a wrong directory is no fingerprint
         harness.data_fingerprint(data)
@@ -549,6 +556,38 @@ def test_cells_on_another_recording_of_the_demos_are_flagged(tmp_path):
     (tmp_path / "trajfm_s1.json").write_text(json.dumps(cells["trajfm_s1"]))
     summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
     assert summary["demo_recordings"] == [] and "## Demo recordings" not in (tmp_path / "report.md").read_text()
+
+
+def test_report_says_which_columns_two_recordings_differ_in(tmp_path):
+    """With column fingerprints (cells from 2026-12-19 on), the warning names the differing
+    columns and how far apart their means are; columns with equal hashes are not listed, and a
+    recording without column fingerprints gives no column verdict."""
+
+    def cell(method, seed, rgbd, columns):
+        c = _fake_cell(method, 2400, [True, False], seed=seed)
+        c["data_fingerprint"] = {"demos_rgbd": rgbd, "demos_pointclouds": rgbd[::-1], "fingerprint_of": "table content"}
+        if columns is not None:
+            c["data_fingerprint"]["demos_rgbd_columns"] = columns
+        return c
+
+    a = {"action": {"sha256": "a1", "mean": [0.5, -0.25]}, "observation.state": {"sha256": "s1", "mean": [1.0]},
+         "observation.images.top_depth": {"sha256": "d1"}, "index": {"sha256": "i1", "mean": [9.5]}}  # fmt: skip
+    b = {**a, "action": {"sha256": "a2", "mean": [0.5, -0.2]}, "observation.images.top_depth": {"sha256": "d2"}}
+    cells = {"trajfm_s0": cell("trajfm", 0, "aaaa", a), "ddpm_s0": cell("ddpm", 0, "bbbb", b)}
+    for name, c in cells.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(c))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    [group] = summary["demo_recordings"]
+    assert group["differing_columns"].keys() == {"action", "observation.images.top_depth"}
+    assert group["differing_columns"]["action"] == pytest.approx(0.05)
+    assert group["differing_columns"]["observation.images.top_depth"] is None
+    assert all("columns" not in r for r in group["recordings"])  # the verdict, not the raw hashes
+    text = (tmp_path / "report.md").read_text()
+    assert "columns that differ: action (means up to 0.05 apart), observation.images.top_depth" in text
+    (tmp_path / "ddpm_s0.json").write_text(json.dumps(cell("ddpm", 0, "bbbb", None)))  # an older cell
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    assert summary["demo_recordings"][0]["differing_columns"] is None
+    assert "columns that differ" not in (tmp_path / "report.md").read_text()
 
 
 def test_one_training_seed_on_two_recordings_is_two_trainings(tmp_path):

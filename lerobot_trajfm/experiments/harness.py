@@ -548,7 +548,64 @@ def table_fingerprint(dataset: Path) -> str:
     return digest.hexdigest()[:16]
 
 
-def data_fingerprint(data: Path, clouds: str = "demos_pointclouds") -> dict[str, str]:
+def column_fingerprints(dataset: Path) -> dict[str, dict]:
+    """Per column of a LeRobot dataset's frame tables: ``sha256`` (16 hex digits) of its values in
+    Arrow's IPC format, and for numeric columns (states, actions, poses) ``mean``, the mean of
+    each dimension over all frames (float64, 6 significant digits). Two recordings whose
+    :func:`table_fingerprint` differ can then be told apart: which columns differ, and whether
+    their means differ at the level of rounding noise or of different trajectories."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    paths = sorted((dataset / "data").rglob("*.parquet"))
+    if not paths:
+        raise FileNotFoundError(f"no frame tables (data/**/*.parquet) under {dataset}: not a LeRobot dataset")
+    digests: dict = {}
+    sums: dict[str, np.ndarray] = {}
+    counts: dict[str, int] = {}
+    for path in paths:
+        parquet = pq.ParquetFile(path)
+        schema = parquet.schema_arrow.remove_metadata()
+        for batch in parquet.iter_batches(batch_size=256):
+            for name, column in zip(schema.names, batch.columns, strict=True):
+                field_schema = pa.schema([schema.field(name)])
+                digests.setdefault(name, hashlib.sha256()).update(
+                    pa.RecordBatch.from_arrays([column], schema=field_schema).serialize()
+                )
+                values = _numeric_rows(column)
+                if values is not None:
+                    sums[name] = sums.get(name, 0) + values.sum(axis=0)
+                    counts[name] = counts.get(name, 0) + len(values)
+    out = {}
+    for name, digest in digests.items():
+        out[name] = {"sha256": digest.hexdigest()[:16]}
+        if counts.get(name):
+            out[name]["mean"] = [float(f"{v:.6g}") for v in np.atleast_1d(sums[name] / counts[name])]
+    return out
+
+
+def _numeric_rows(column) -> "np.ndarray | None":
+    """A numeric (or fixed-size list / nested list of numeric) Arrow column as (frames, dims)
+    float64, or None for anything else (images, strings)."""
+    import numpy as np
+    import pyarrow as pa
+
+    if isinstance(column.type, pa.ExtensionType):  # e.g. the Hugging Face writer's Array2D
+        column = column.storage
+    kind = column.type
+    while pa.types.is_list(kind) or pa.types.is_fixed_size_list(kind) or pa.types.is_large_list(kind):
+        kind = kind.value_type
+    if not (pa.types.is_floating(kind) or pa.types.is_integer(kind) or pa.types.is_boolean(kind)):
+        return None
+    try:
+        rows = np.asarray(column.to_pylist(), dtype=np.float64)
+    except ValueError:  # ragged lists
+        return None
+    return rows.reshape(len(rows), -1)
+
+
+def data_fingerprint(data: Path, clouds: str = "demos_pointclouds") -> dict:
     """sha256 of the frame tables (``data/**/*.parquet``: states, actions, depth, clouds) of the
     demos and of their clouds, so that cells run on other machines or days can be checked to have
     trained on the same demos (the recorders are seeded; videos are left out, as encoders may differ).
@@ -559,9 +616,12 @@ def data_fingerprint(data: Path, clouds: str = "demos_pointclouds") -> dict[str,
     What is hashed is each table's content (its columns and their types, in Arrow's IPC format),
     not the file's bytes: the Hugging Face writer stamps a random ``fingerprint`` into every
     parquet file's metadata, so two recordings of the same seeds differ in bytes but not in
-    content. (Cells written before 2026-12-17 hashed the bytes; ``fingerprint_of`` says which.)"""
+    content. (Cells written before 2026-12-17 hashed the bytes; ``fingerprint_of`` says which.)
+    ``demos_rgbd_columns`` (:func:`column_fingerprints`; cells from 2026-12-19 on) says, for two
+    recordings that differ, in which columns and by how much."""
     out = {"demos_rgbd": table_fingerprint(data / "demos_rgbd"), "demos_pointclouds": table_fingerprint(data / clouds)}
     out["fingerprint_of"] = "table content"
+    out["demos_rgbd_columns"] = column_fingerprints(data / "demos_rgbd")
     return out
 
 

@@ -221,6 +221,8 @@ def demo_recordings(cells: list[dict]) -> list[dict]:
             fp["demos_rgbd"], {"demos_rgbd": fp["demos_rgbd"], "demos_pointclouds": set(), "cells": [], "processors": set()}
         )
         recording["demos_pointclouds"].add(fp["demos_pointclouds"])
+        if fp.get("demos_rgbd_columns") and "columns" not in recording:
+            recording["columns"] = fp["demos_rgbd_columns"]
         recording["cells"].append(Path(cell.get("_path", cell["cell"].get("name", "?"))).stem)
         recording["processors"].add((cell.get("machine") or {}).get("processor") or "?")
     out = []
@@ -228,8 +230,34 @@ def demo_recordings(cells: list[dict]) -> list[dict]:
         if len(recordings) > 1:
             listed = [{**r, "demos_pointclouds": sorted(r["demos_pointclouds"]), "cells": sorted(r["cells"]),
                        "processors": sorted(r["processors"])} for r in recordings.values()]  # fmt: skip
-            out.append({"task": task, "num_demos": num_demos, "demo_seed": demo_seed,
-                        "recordings": sorted(listed, key=lambda r: (-len(r["cells"]), r["demos_rgbd"]))})  # fmt: skip
+            listed = sorted(listed, key=lambda r: (-len(r["cells"]), r["demos_rgbd"]))
+            for r in listed:
+                r.pop("columns", None)
+            out.append({"task": task, "num_demos": num_demos, "demo_seed": demo_seed, "recordings": listed,
+                        "differing_columns": differing_columns([r.get("columns") for r in recordings.values()])})  # fmt: skip
+    return out
+
+
+def differing_columns(recordings: list[dict | None]) -> dict[str, float | None] | None:
+    """The columns whose content differs between recordings (their ``demos_rgbd_columns``), each
+    with the largest difference between the recordings' per-dimension means (None for columns
+    without means, e.g. depth images); None unless every recording has column fingerprints
+    (cells from before 2026-12-19 have none)."""
+    if not recordings or any(not r for r in recordings):
+        return None
+    out = {}
+    for name in sorted(set().union(*recordings)):
+        entries = [r.get(name) for r in recordings]
+        if any(e is None for e in entries):
+            out[name] = None  # a column some recordings lack
+            continue
+        if len({e["sha256"] for e in entries}) == 1:
+            continue
+        means = [e.get("mean") for e in entries]
+        if all(m is not None and len(m) == len(means[0]) for m in means):
+            out[name] = max(abs(a - b) for dims in zip(*means, strict=True) for a in dims for b in dims)
+        else:
+            out[name] = None
     return out
 
 
@@ -243,6 +271,11 @@ def format_recordings_markdown(summary: dict) -> str:
         for r in group["recordings"]:
             lines.append(f"  - rgbd {r['demos_rgbd']}, clouds {', '.join(r['demos_pointclouds'])} (on {', '.join(r['processors'])}): "
                          f"{len(r['cells'])} cells ({', '.join(r['cells'])})")  # fmt: skip
+        differing = group.get("differing_columns")
+        if differing is not None:
+            listed = ", ".join(name if gap is None else f"{name} (means up to {gap:.2g} apart)"
+                               for name, gap in differing.items())  # fmt: skip
+            lines.append(f"  - columns that differ: {listed or 'none'}")
     return "\n".join(lines)
 
 
