@@ -3,8 +3,10 @@ through the real CLIs, resumes without redoing finished cells, and never leaves 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import shutil
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -799,6 +801,117 @@ def test_growing_a_cell_adds_only_the_missing_episodes(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match=rf"{name}: cannot add episodes.*another --results_dir"):
         harness.run(replace(grow, eval_episodes=8))
     assert (results / f"{name}.json").read_text() == saved and len(runs) == 4
+
+
+def test_growing_a_cell_whose_checkpoint_is_gone_retrains_it_and_proves_it_is_the_same(tmp_path, monkeypatch):
+    """--grow_retrain=true: a cell whose checkpoint went with another machine is trained again, and
+    episodes are added only if the new checkpoint is the cell's own: the same demos, the same loss
+    curve, and the same weights (sha256) or, for cells that predate the digest, the same first
+    evaluation batch. Any difference is refused with what differs, the cell's JSON untouched."""
+    runs = []
+    _fake_lerobot(monkeypatch, runs)
+    fake = {"weights": b"w0", "loss": "0.5", "reward": 0.0}
+
+    def fake_run(cmd, log):  # lerobot-train writes weights and a loss line; lerobot-eval as in _fake_lerobot
+        args = dict(a[2:].split("=", 1) for a in cmd[1:] if a.startswith("--") and "=" in a)
+        out = Path(args["output_dir"])
+        log.parent.mkdir(parents=True, exist_ok=True)
+        runs.append(cmd)
+        if Path(cmd[0]).name == "lerobot-train":
+            (out / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+            (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").write_bytes(fake["weights"])
+            log.write_text(f"INFO x step:1 smpl:8 loss:{fake['loss']} grdn:1.5\n")
+            return 2.0
+        seeds = range(int(args["seed"]), int(args["seed"]) + int(args["eval.n_episodes"]))
+        metrics = {"sum_rewards": [s + fake["reward"] for s in seeds], "max_rewards": [1.0 for _ in seeds],
+                   "successes": [s % 2 == 0 for s in seeds]}  # fmt: skip
+        out.mkdir(parents=True)
+        (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}], "overall": {}}))
+        return 3.0
+
+    monkeypatch.setattr(harness, "_run", fake_run)
+    results, work = tmp_path / "results", tmp_path / "work"
+    name = "drawer-open-v3__trajfm__seed0"
+    cfg = harness.ExperimentConfig(grid="smoke", results_dir=results, work_dir=work, cells=[name])
+    assert harness.run(cfg) == {name: "ran"}
+    path = results / f"{name}.json"
+    first = json.loads(path.read_text())
+    assert first["checkpoint_sha256"] == hashlib.sha256(b"w0").hexdigest()[:16]
+
+    def checkpoint_gone():
+        shutil.rmtree(work / "train")
+
+    def trainings():
+        return sum(Path(c[0]).name == "lerobot-train" for c in runs)
+
+    grow = replace(cfg, eval_episodes=5, grow_eval=True)
+    # the cell's own training, but its weights changed since: refused by a plain grow
+    (weights,) = (work / "train").rglob("model.safetensors")
+    weights.write_bytes(b"w2")
+    with pytest.raises(RuntimeError, match=r"has other weights than the cell recorded"):
+        harness.run(grow)
+    checkpoint_gone()
+    with pytest.raises(FileNotFoundError, match="--grow_retrain=true"):
+        harness.run(grow)
+    with pytest.raises(ValueError, match="with --grow_eval=true"):
+        harness.run(replace(cfg, grow_retrain=True))
+    retrain = replace(grow, grow_retrain=True)
+    saved = path.read_text()
+    # other weights, other loss curve: refused, nothing added; the new training is kept for a rerun elsewhere
+    fake["weights"] = b"w1"
+    with pytest.raises(RuntimeError, match=rf"{name}: retrained, but its weights' sha256 .* the cell is left as it was"):
+        harness.run(retrain)
+    assert path.read_text() == saved and (work / "train").is_dir()
+    # the kept retraining is never used unchecked, with or without the flag
+    with pytest.raises(RuntimeError, match="weights' sha256"):
+        harness.run(grow)
+    assert path.read_text() == saved
+    checkpoint_gone()
+    fake["weights"], fake["loss"] = b"w0", "0.51"
+    with pytest.raises(RuntimeError, match=r"loss curve differs from the cell's at step 1 .*'loss': 0.5.*'loss': 0.51"):
+        harness.run(retrain)
+    assert path.read_text() == saved
+    # the same training: one retraining, then only the missing episodes (the digest is the check)
+    checkpoint_gone()
+    fake["loss"] = "0.5"
+    n = len(runs)
+    assert harness.run(retrain) == {name: "grew"}
+    assert [Path(c[0]).name for c in runs[n:]] == ["lerobot-train", "lerobot-eval"] and "--seed=100002" in runs[-1]
+    grown = json.loads(path.read_text())
+    assert [e["seed"] for e in grown["episodes"]] == [100000 + i for i in range(5)]
+    assert grown["episodes"][:2] == first["episodes"] and grown["wall_clock_s"]["train_s"] == first["wall_clock_s"]["train_s"]
+    (again,) = grown["retrainings"]
+    assert again["checks"] == ["loss curve: 1 logged lines equal", f"weights: sha256 {first['checkpoint_sha256']} equal"]
+    assert again["train_s"] == 2.0 and again["train_reused"] is False and "first_batch_eval" not in again
+    # a cell that predates the digest: its first evaluation batch (2 episodes, --eval.batch_size=2) is
+    # evaluated again and must give the same episodes
+    old = {k: v for k, v in grown.items() if k not in ("checkpoint_sha256", "retrainings")}
+    path.write_text(json.dumps(old))
+    checkpoint_gone()
+    fake["reward"] = 1e-9
+    with pytest.raises(RuntimeError, match=r"first evaluation batch differs at seed 100000"):
+        harness.run(replace(retrain, eval_episodes=6))
+    assert json.loads(path.read_text()) == old
+    fake["reward"] = 0.0
+    n = len(runs)
+    assert harness.run(replace(retrain, eval_episodes=6)) == {name: "grew"}  # the kept retraining, reused
+    assert [Path(c[0]).name for c in runs[n:]] == ["lerobot-eval", "lerobot-eval"]
+    assert "--seed=100000" in runs[n] and "--eval.n_episodes=2" in runs[n] and "--eval.batch_size=2" in runs[n]
+    assert "--seed=100005" in runs[n + 1] and "--eval.n_episodes=1" in runs[n + 1]
+    grown = json.loads(path.read_text())
+    (again,) = grown["retrainings"]
+    assert again["checks"] == ["loss curve: 1 logged lines equal", "first evaluation batch: 2 episodes equal"]
+    assert again["train_reused"] is True and again["first_batch_eval"]["episodes"] == 2
+    assert grown["checkpoint_sha256"] == first["checkpoint_sha256"] and len(grown["episodes"]) == 6
+    # demos recorded here with other content than the cell trained on: refused before any training
+    grown["data_fingerprint"] = {"demos_rgbd": "a", "demos_pointclouds": "b", "fingerprint_of": "table content"}
+    path.write_text(json.dumps(grown))
+    monkeypatch.setattr(harness, "table_fingerprint", lambda dataset: "c")
+    checkpoint_gone()
+    n = trainings()
+    with pytest.raises(ValueError, match=r"the demos on this machine .*'c'.* are not the ones it trained on .*'a'"):
+        harness.run(replace(retrain, eval_episodes=7))
+    assert trainings() == n and json.loads(path.read_text()) == grown
 
 
 def test_sim_table_wrapper_passes_the_paper_settings_to_the_harness(tmp_path):

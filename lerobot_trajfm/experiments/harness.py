@@ -12,6 +12,8 @@ real ``lerobot-train`` + ``lerobot-eval``, written as one JSON per finished cell
     lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu --steps=2400 --eval_checkpoints='[800,1600]'
     # 20-episode cells grown to 50 from their kept checkpoints (seeds 100020.. added, 0-19 kept)
     lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu --steps=2400 --eval_episodes=50 --grow_eval=true
+    # ... also cells whose checkpoints went with another machine: trained again, checked to be the same
+    lerobot-trajfm-experiment --grid=metaworld_cpu --steps=2400 --eval_episodes=50 --grow_eval=true --grow_retrain=true
 
 How it accumulates: a cell's result lands in ``<results_dir>/<cell>.json`` only when its
 training and evaluation both finished (written to a temporary file and renamed), so a grid can be
@@ -21,7 +23,10 @@ first). A finished cell counts only at the budget it ran with: resuming a result
 value of any :data:`RESUME_FIELDS` (steps, demos, points, batch, preset, seeds, extra args) or other
 evaluation episodes is refused before anything runs (:func:`resume_conflicts`); with
 ``--grow_eval=true``, cells with fewer episodes than asked get the missing ones from their kept
-checkpoint instead (:func:`grow_cell`: the JSON is replaced only once the added episodes finished).
+checkpoint instead (:func:`grow_cell`: the JSON is replaced only once the added episodes finished);
+``--grow_retrain=true`` also grows cells whose checkpoint went with another machine, by training them
+again and adding episodes only if the new checkpoint is provably the cell's own
+(:func:`retrain_for_growth`).
 Demos and clouds are recorded once per task into ``<work_dir>/data``; cells whose training
 flags are identical (a method and its inference-only ablations, e.g. Euler at eval) share one
 training run. Checkpoints stay in ``work_dir`` (outside git); commit only ``results_dir``.
@@ -226,6 +231,11 @@ class ExperimentConfig:
     # next seeds) from their kept checkpoint, appended to their JSON (grow_cell); without it such a
     # results dir is refused as another budget.
     grow_eval: bool = False
+    # With --grow_eval: a cell whose checkpoint is not on this machine is trained again from its
+    # recorded command on its recorded demos, and gets the missing episodes only if the retrained
+    # checkpoint is the cell's own (retrain_for_growth: the same demos, loss curve and weights or
+    # first evaluation batch); otherwise refused, the cell's JSON left as it was.
+    grow_retrain: bool = False
 
 
 def check_spec(spec: GridSpec) -> None:
@@ -442,10 +452,28 @@ def cell_checkpoint(spec: GridSpec, cell: Cell, train_dir: Path) -> Path:
     return train_dir / "checkpoints" / get_step_identifier(cell.checkpoint, spec.steps) / "pretrained_model"
 
 
-def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> tuple[Path, dict, list[str]]:
+def checkpoint_digest(checkpoint: Path) -> str | None:
+    """sha256 (16 hex digits) of a checkpoint's weights (``model.safetensors``), or None without
+    them. lerobot-train writes the same bytes for the same weights, so two trainings gave the same
+    policy iff their digests are equal (cells from 2026-12-20 on record it)."""
+    weights = Path(checkpoint) / "model.safetensors"
+    if not weights.is_file():
+        return None
+    digest = hashlib.sha256()
+    with open(weights, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
+def train(
+    spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str, retrained_for: str | None = None
+) -> tuple[Path, dict, list[str]]:
     """Train (or reuse a finished training with identical flags); returns the checkpoint and the
     training's record (its own wall-clock and loss curve, kept with it, so a reusing cell reports them
-    too, with ``reused: true``)."""
+    too, with ``reused: true``). ``retrained_for``: the finished cell this training redoes
+    (:func:`retrain_for_growth`), kept in its record so that episodes are never added to that cell
+    from it unchecked."""
     out, cmd = train_command(spec, cell, clouds, work, device)
     done = out / "trajfm_train_done.json"
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
@@ -458,6 +486,8 @@ def train(spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str) -> 
     log = work / "logs" / cell.task / f"{out.name}_train.log"  # named like the training, not the cell
     seconds = _run(cmd, log)
     record = {"seconds": seconds, "command": cmd, "curve": training_curve(log.read_text(errors="replace"), log_freq)}
+    if retrained_for is not None:
+        record["retrained_for_growth"] = retrained_for
     write_json_atomic(done, record, indent=None)  # the marker appears whole or not at all
     return checkpoint, {**record, "reused": False}, cmd
 
@@ -661,6 +691,7 @@ def run_cell(
         "train_curve": training.get("curve", []),
         "commands": {"train": train_cmd, "eval": eval_cmd},
         "checkpoint_evaluated": "last" if cell.checkpoint is None else cell.checkpoint,
+        "checkpoint_sha256": checkpoint_digest(checkpoint),
         "demo_seeds": demo_seeds,
         "data_fingerprint": data_fingerprint(clouds.parent, clouds.name),
         "held_out": held_out_report(cell.task, demo_seeds, eval_seeds),
@@ -680,9 +711,97 @@ def _evaluation_record(result: dict) -> dict:
             "overall": result["overall"]}  # fmt: skip
 
 
+_EPISODE_FIELDS = ("seed", "sum_reward", "max_reward", "success")
+
+
+def _first_batch_size(recorded: dict, spec: GridSpec) -> int:
+    """How many episodes the cell's first ``lerobot-eval`` ran together (its ``--eval.batch_size``):
+    the policy's noise for those depends on the batch, so only that whole batch can be re-evaluated
+    to the same numbers."""
+    runs = recorded.get("evaluations") or [{"command": (recorded.get("commands") or {}).get("eval") or []}]
+    for arg in runs[0].get("command") or []:
+        if arg.startswith("--eval.batch_size="):
+            return int(arg.split("=", 1)[1])
+    return min(spec.eval_batch_size, len(recorded.get("episodes") or []))
+
+
+def retrain_for_growth(
+    spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, runtime: EvalRuntime = EvalRuntime()
+) -> tuple[Path, dict]:
+    """Train a finished cell again on this machine (its checkpoint went with another one) and prove
+    that the new checkpoint is the cell's own before any episode is added to it; returns the
+    checkpoint and a record of the retraining and of each check (kept in the cell's ``retrainings``).
+    A retraining already here (kept from an earlier try) is reused, and checked again.
+
+    The checks, each refusing with what differs (the cell's JSON is not touched; the new training
+    stays in the work dir, where a rerun into another ``--results_dir`` reuses it):
+
+    1. the demos: this machine's recording has the table fingerprints the cell trained on (cells
+       that hashed file bytes, before 2026-12-17, cannot be compared here: checks 2-3 decide);
+    2. the loss curve: every value lerobot-train logged equals the recorded one;
+    3. the policy: the weights' sha256 equals the recorded ``checkpoint_sha256``, or, for cells that
+       predate it, the cell's first evaluation batch (the episodes its first ``lerobot-eval`` ran
+       together) evaluated again gives the same episodes, reward for reward, to the last digit.
+
+    Training is deterministic for a given CPU make and package versions (seen: the assembly ddpm
+    cell rerun on another VM, ``docs/results.md``); where it is not, the checks say so instead of
+    mixing two policies' episodes in one cell."""
+    name = cell.name
+    clouds, data_times = prepare_data(spec, cell.task, work)
+    fingerprint = recorded.get("data_fingerprint") or {}
+    checks = []
+    if fingerprint.get("fingerprint_of") == "table content":
+        here = {"demos_rgbd": table_fingerprint(clouds.parent / "demos_rgbd"), "demos_pointclouds": table_fingerprint(clouds)}
+        there = {k: fingerprint.get(k) for k in here}
+        if here != there:
+            raise ValueError(
+                f"{name}: the demos on this machine ({here}) are not the ones it trained on ({there}): a training on "
+                f"them would be another cell; rerun it into another --results_dir (report: 'Demo recordings')"
+            )
+        checks.append("demos: same table fingerprints")
+    checkpoint, training, train_cmd = train(spec, cell, clouds, work, device, retrained_for=name)
+    kept = f"the new training stays in {checkpoint.parents[2]}; the cell is left as it was"
+    curve, recorded_curve = training.get("curve") or [], recorded.get("train_curve") or []
+    if recorded_curve:
+        if len(curve) != len(recorded_curve):
+            raise RuntimeError(f"{name}: retrained, but lerobot-train logged {len(curve)} loss lines, the cell {len(recorded_curve)}; {kept}")
+        for now, then in zip(curve, recorded_curve, strict=True):
+            if any(now.get(k) != v for k, v in then.items()):
+                raise RuntimeError(
+                    f"{name}: retrained, but its loss curve differs from the cell's at step {then.get('step')} "
+                    f"(recorded {then}, now {now}): training does not reproduce on this machine; {kept}"
+                )
+        checks.append(f"loss curve: {len(curve)} logged lines equal")
+    record = {"train_s": training.get("seconds"), "train_reused": training["reused"], "train_command": train_cmd,
+              "data_s": data_times, "machine": None, "git_commit": git_commit(), "checks": checks}  # fmt: skip
+    digest, wanted = checkpoint_digest(checkpoint), recorded.get("checkpoint_sha256")
+    if wanted is not None:
+        if digest != wanted:
+            raise RuntimeError(f"{name}: retrained, but its weights' sha256 {digest} is not the cell's {wanted}; {kept}")
+        checks.append(f"weights: sha256 {digest} equal")
+    else:
+        have = recorded.get("episodes") or []
+        k = min(_first_batch_size(recorded, spec), len(have))
+        again, eval_s, eval_cmd = evaluate(spec, replace(cell, eval_episodes=k), checkpoint, work, device, runtime=runtime)
+        for now, then in zip(again["episodes"], have[:k], strict=True):
+            if any(now.get(f) != then.get(f) for f in _EPISODE_FIELDS):
+                raise RuntimeError(
+                    f"{name}: retrained, but its first evaluation batch differs at seed {then.get('seed')} "
+                    f"(recorded {[then.get(f) for f in _EPISODE_FIELDS]}, now {[now.get(f) for f in _EPISODE_FIELDS]}): "
+                    f"not the cell's policy; {kept}"
+                )
+        checks.append(f"first evaluation batch: {k} episodes equal")
+        record["first_batch_eval"] = {"episodes": k, "eval_s": eval_s, "command": eval_cmd}
+    from ..scripts.benchmark import machine
+
+    record["machine"], record["checkpoint_sha256"] = machine(), digest
+    logger.info("%s: retrained checkpoint is the cell's own (%s)", name, "; ".join(checks))
+    return checkpoint, record
+
+
 def grow_cell(
     spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: Path, device: str,
-    runtime: EvalRuntime = EvalRuntime(),
+    runtime: EvalRuntime = EvalRuntime(), retrain: bool = False,
 ) -> dict:
     """A finished cell with fewer evaluation episodes than ``cell.eval_episodes``, given the missing
     ones: its kept checkpoint evaluated on the next seeds (``eval_seed + n``, ...), the episodes
@@ -695,8 +814,9 @@ def grow_cell(
     valid samples; the same command twice gives the same ones).
 
     Refused, with the cell's JSON left as it was, when the training the cell recorded is not the one
-    this command's flags name, or its checkpoint is no longer on this machine (then rerun the cell
-    into another ``--results_dir``)."""
+    this command's flags name, or its checkpoint is no longer on this machine and ``retrain`` is off
+    (``--grow_retrain=true``: :func:`retrain_for_growth` trains it again and checks that it is the
+    cell's own; else rerun the cell into another ``--results_dir``)."""
     from .initial_states import held_out_report
 
     name = cell.name
@@ -716,10 +836,24 @@ def grow_cell(
             f"(--output_dir={out}); pass the flags it ran with (e.g. --eval_checkpoints, --steps, --work_dir)"
         )
     checkpoint = cell_checkpoint(spec, cell, out)
-    if not checkpoint.exists() or _read_train_done(out / "trajfm_train_done.json") is None:
+    marker = _read_train_done(out / "trajfm_train_done.json") if checkpoint.exists() else None
+    retraining = None
+    if marker is None and not retrain:
         raise FileNotFoundError(
             f"{name}: cannot add episodes, its training's checkpoint {checkpoint} is not on this machine (or its "
-            "training never finished here); rerun the cell into another --results_dir instead"
+            "training never finished here); --grow_retrain=true trains it again and adds episodes only if it "
+            "reproduces the cell, or rerun the cell into another --results_dir"
+        )
+    if marker is None or marker.get("retrained_for_growth"):  # not the training that made the cell: check it
+        if cell.checkpoint is not None:
+            raise ValueError(f"{name}: an intermediate checkpoint's cell is not retrained; grow its training's last-checkpoint cell")
+        retrained, retraining = retrain_for_growth(spec, cell, recorded, work, device, runtime)
+        if retrained != checkpoint:
+            raise RuntimeError(f"{name}: retrained into {retrained}, not the recorded {checkpoint}")
+    elif recorded.get("checkpoint_sha256") not in (None, checkpoint_digest(checkpoint)):
+        raise RuntimeError(
+            f"{name}: the checkpoint here ({checkpoint}) has other weights than the cell recorded "
+            f"(sha256 {checkpoint_digest(checkpoint)}, recorded {recorded['checkpoint_sha256']}); the cell is left as it was"
         )
     commit = git_commit()
     evaluation, eval_s, eval_cmd = evaluate(
@@ -737,6 +871,9 @@ def grow_cell(
         "cell": {**recorded["cell"], "eval_episodes": n},
         "wall_clock_s": {**recorded.get("wall_clock_s", {}), "eval_s": sum(r["eval_s"] or 0 for r in runs) + eval_s},
         "evaluations": [*runs, _evaluation_record(added)],
+        # the weights evaluated (cells before this field get it here, from the checkpoint they were grown from)
+        "checkpoint_sha256": recorded.get("checkpoint_sha256") or checkpoint_digest(checkpoint),
+        **({"retrainings": [*recorded.get("retrainings", []), retraining]} if retraining else {}),
         "held_out": held_out_report(cell.task, recorded["demo_seeds"], [e["seed"] for e in episodes]),
         "episodes": episodes,
         "overall": {"n_episodes": n, "pc_success": 100 * sum(e["success"] for e in episodes) / n,
@@ -780,6 +917,8 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
             "them side by side), or the recorded values to resume this one"
             + ("" if cfg.grow_eval else " (--grow_eval=true adds evaluation episodes to finished cells)") + "."
         )
+    if cfg.grow_retrain and not cfg.grow_eval:
+        raise ValueError("--grow_retrain=true retrains cells to add episodes to them: pass it with --grow_eval=true")
     runtime = EvalRuntime(cfg.eval_async_envs, cfg.eval_video_from_observation)
     status = {}
     for i, cell in enumerate(cells, 1):
@@ -792,7 +931,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
                 continue
             logger.info("[%d/%d] %s: %d episodes, adding %d ...", i, len(cells), cell.name, have,
                         cell.eval_episodes - have)  # fmt: skip
-            result = grow_cell(spec, cell, recorded, results, work, cfg.device, runtime)
+            result = grow_cell(spec, cell, recorded, results, work, cfg.device, runtime, retrain=cfg.grow_retrain)
             successes = sum(e["success"] for e in result["episodes"])
             logger.info("[%d/%d] %s: %d/%d successes", i, len(cells), cell.name, successes, len(result["episodes"]))
             status[cell.name] = "grew"
