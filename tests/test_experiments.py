@@ -7,6 +7,7 @@ import hashlib
 import json
 import math
 import shutil
+import sys
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -267,19 +268,42 @@ def test_sampler_variants_share_the_training_and_change_only_inference():
     assert status == {"assembly-v3__trajfm@rk4_1__seed0": "to do"}
 
 
+def test_cells_record_which_cpu_ran_them(tmp_path):
+    """The CPU id of the first processor block: family, model, stepping and a digest of its flags
+    (their order does not matter); None without x86 fields."""
+    from lerobot_trajfm.scripts.benchmark import _cpu_id
+
+    block = "processor\t: {i}\ncpu family\t: 26\nmodel\t\t: {m}\nmodel name\t: AMD EPYC\nstepping\t: 1\nflags\t\t: {f}\n"
+    info = tmp_path / "cpuinfo"
+    info.write_text(block.format(i=0, m=2, f="fpu avx2 avx512f") + "\n" + block.format(i=1, m=9, f="fpu"))
+    flags = hashlib.sha256(b"avx2 avx512f fpu").hexdigest()[:8]
+    assert _cpu_id(info) == f"family 26 model 2 stepping 1 flags {flags}"
+    info.write_text(block.format(i=0, m=2, f="avx512f fpu avx2"))
+    assert _cpu_id(info) == f"family 26 model 2 stepping 1 flags {flags}"
+    info.write_text(block.format(i=0, m=1, f="avx512f fpu avx2"))
+    assert _cpu_id(info) != f"family 26 model 2 stepping 1 flags {flags}"
+    info.write_text("processor\t: 0\nBogoMIPS\t: 50.00\n")  # e.g. an ARM machine
+    assert _cpu_id(info) is None and _cpu_id(tmp_path / "missing") is None
+
+
 def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     pytest.importorskip("metaworld")
     results, work = tmp_path / "results", tmp_path / "work"
     cfg = harness.ExperimentConfig(grid="smoke", results_dir=results, work_dir=work)
     status = harness.run(cfg)
     assert set(status.values()) == {"ran"} and len(status) == 2
-    prints = set()
+    prints, weights = set(), {}
     for name in status:
         cell = json.loads((results / f"{name}.json").read_text())
+        # the weights it evaluated, as lerobot-train saved them
+        out = Path(next(a for a in cell["commands"]["train"] if a.startswith("--output_dir=")).split("=", 1)[1])
+        saved = (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").read_bytes()
+        weights[name] = cell["checkpoint_sha256"]
+        assert weights[name] == hashlib.sha256(saved).hexdigest()[:16]
         prints.add(json.dumps(cell["data_fingerprint"], sort_keys=True))
         assert len(cell["episodes"]) == 2 and [e["seed"] for e in cell["episodes"]] == [100000, 100001]
         assert cell["checkpoint_evaluated"] == "last" and cell["wall_clock_s"]["eval_s"] > 0
-        assert cell["versions"]["lerobot"] and cell["machine"]["cpus"]
+        assert cell["versions"]["lerobot"] and cell["machine"]["cpus"] and cell["machine"]["torch_cpu_capability"]
         held = cell["held_out"]  # 2 demos (seeds 0, 1), 2 evaluation episodes (100000, 100001)
         assert held["distinct_eval_initial_states"] == 2 and held["eval_states_equal_to_a_demo"] == 0
         assert cell["demo_seeds"] == [0, 1] and held["min_distance_to_a_demo"] > 0
@@ -288,6 +312,7 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     # both cells trained on the same demos: one fingerprint, of both tables; it changes with the
     # data, and not with the file's metadata (the HF writer's random fingerprint: a re-recording)
     assert len(prints) == 1
+    assert len(set(weights.values())) == 2  # two methods, two trainings, two policies
     assert json.loads(next(iter(prints))).keys() == {"demos_rgbd", "demos_pointclouds", "fingerprint_of", "demos_rgbd_columns"}
     data = next((work / "data").iterdir())  # the one task's demos
     clouds = harness._clouds_name(harness.GRIDS["smoke"])  # 64 points: demos_pointclouds_64pts
@@ -529,14 +554,16 @@ def test_cells_on_another_recording_of_the_demos_are_flagged(tmp_path):
     the report still pairs their cells (same seeds) but names both recordings, their cells and
     CPUs; one recording, or cells with the old byte hash, give no warning."""
 
-    def cell(method, seed, rgbd, processor, of="table content"):
+    def cell(method, seed, rgbd, processor, of="table content", cpu_id=None):
         c = _fake_cell(method, 2400, [True, False, True], seed=seed)
         c["grid"].update(num_demos=50, demo_seed=0)
         c["data_fingerprint"] = {"demos_rgbd": rgbd, "demos_pointclouds": rgbd[::-1], "fingerprint_of": of}
-        c["machine"] = {"processor": processor}
+        c["machine"] = {"processor": processor, **({"cpu_id": cpu_id} if cpu_id else {})}
         return c
 
-    cells = {"ddpm_s0": cell("ddpm", 0, "aaaa", "AMD EPYC"), "trajfm_s0": cell("trajfm", 0, "aaaa", "AMD EPYC"),
+    # two VMs of one CPU name, told apart by the CPU id that newer cells record
+    cells = {"ddpm_s0": cell("ddpm", 0, "aaaa", "AMD EPYC"),
+             "trajfm_s0": cell("trajfm", 0, "aaaa", "AMD EPYC", cpu_id="family 26 model 2 stepping 1 flags 78b0b3f3"),
              "trajfm_s1": cell("trajfm", 1, "bbbb", "Intel(R) Xeon(R) Processor")}  # fmt: skip
     for name, c in cells.items():
         (tmp_path / f"{name}.json").write_text(json.dumps(c))
@@ -544,7 +571,8 @@ def test_cells_on_another_recording_of_the_demos_are_flagged(tmp_path):
     [group] = summary["demo_recordings"]
     assert (group["task"], group["num_demos"]) == ("assembly-v3", 50)
     assert [(r["demos_rgbd"], r["cells"], r["processors"]) for r in group["recordings"]] == [
-        ("aaaa", ["ddpm_s0", "trajfm_s0"], ["AMD EPYC"]), ("bbbb", ["trajfm_s1"], ["Intel(R) Xeon(R) Processor"])]
+        ("aaaa", ["ddpm_s0", "trajfm_s0"], ["AMD EPYC", "AMD EPYC family 26 model 2 stepping 1 flags 78b0b3f3"]),
+        ("bbbb", ["trajfm_s1"], ["Intel(R) Xeon(R) Processor"])]
     text = (tmp_path / "report.md").read_text()
     assert "## Demo recordings" in text and "2 recordings of the same demo seeds" in text
     assert "rgbd bbbb, clouds bbbb (on Intel(R) Xeon(R) Processor): 1 cells (trajfm_s1)" in text
@@ -812,15 +840,17 @@ def test_growing_a_cell_whose_checkpoint_is_gone_retrains_it_and_proves_it_is_th
     _fake_lerobot(monkeypatch, runs)
     fake = {"weights": b"w0", "loss": "0.5", "reward": 0.0}
 
-    def fake_run(cmd, log):  # lerobot-train writes weights and a loss line; lerobot-eval as in _fake_lerobot
+    def fake_run(cmd, log, watch=None):  # lerobot-train: weights and a loss line; lerobot-eval as in _fake_lerobot
         args = dict(a[2:].split("=", 1) for a in cmd[1:] if a.startswith("--") and "=" in a)
         out = Path(args["output_dir"])
         log.parent.mkdir(parents=True, exist_ok=True)
         runs.append(cmd)
         if Path(cmd[0]).name == "lerobot-train":
+            log.write_text(f"INFO x step:1 smpl:8 loss:{fake['loss']} grdn:1.5\n")
+            if watch is not None and (stop := watch(log.read_text())):  # what _run does while it trains
+                raise RuntimeError(stop)
             (out / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
             (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").write_bytes(fake["weights"])
-            log.write_text(f"INFO x step:1 smpl:8 loss:{fake['loss']} grdn:1.5\n")
             return 2.0
         seeds = range(int(args["seed"]), int(args["seed"]) + int(args["eval.n_episodes"]))
         metrics = {"sum_rewards": [s + fake["reward"] for s in seeds], "max_rewards": [1.0 for _ in seeds],
@@ -839,7 +869,7 @@ def test_growing_a_cell_whose_checkpoint_is_gone_retrains_it_and_proves_it_is_th
     assert first["checkpoint_sha256"] == hashlib.sha256(b"w0").hexdigest()[:16]
 
     def checkpoint_gone():
-        shutil.rmtree(work / "train")
+        shutil.rmtree(work / "train", ignore_errors=True)
 
     def trainings():
         return sum(Path(c[0]).name == "lerobot-train" for c in runs)
@@ -870,7 +900,7 @@ def test_growing_a_cell_whose_checkpoint_is_gone_retrains_it_and_proves_it_is_th
     fake["weights"], fake["loss"] = b"w0", "0.51"
     with pytest.raises(RuntimeError, match=r"loss curve differs from the cell's at step 1 .*'loss': 0.5.*'loss': 0.51"):
         harness.run(retrain)
-    assert path.read_text() == saved
+    assert path.read_text() == saved and not list((work / "train").rglob("trajfm_train_done.json"))  # stopped: nothing kept
     # the same training: one retraining, then only the missing episodes (the digest is the check)
     checkpoint_gone()
     fake["loss"] = "0.5"
@@ -912,6 +942,27 @@ def test_growing_a_cell_whose_checkpoint_is_gone_retrains_it_and_proves_it_is_th
     with pytest.raises(ValueError, match=r"the demos on this machine .*'c'.* are not the ones it trained on .*'a'"):
         harness.run(replace(retrain, eval_episodes=7))
     assert trainings() == n and json.loads(path.read_text()) == grown
+
+
+def test_a_watched_command_is_stopped_at_the_first_line_its_watcher_refuses(tmp_path, monkeypatch):
+    """_run(watch=...) looks at the complete lines logged so far while the command runs, and stops it
+    at the first the watcher refuses: a retraining that differs from its cell does not run to the end."""
+    monkeypatch.setattr(harness, "_WATCH_EVERY_S", 0.05)
+    script = "import time\nfor i in range(200):\n    print(f'INFO step:{i} loss:0.5', flush=True)\n    time.sleep(0.02)\n"
+    seen = []
+
+    def watch(text):
+        seen.append(text)
+        return "differs at step 5" if "step:5 " in text else None
+
+    log = tmp_path / "log.txt"
+    with pytest.raises(RuntimeError, match=r"differs at step 5 \(stopped python.* early; log .*log.txt\)"):
+        harness._run([sys.executable, "-c", script], log, watch=watch)
+    assert all(t == "" or t.endswith("\n") for t in seen)  # complete lines only
+    assert "step:5 " in log.read_text() and "step:199 " not in log.read_text()  # stopped, not run to the end
+    # without a refusal it runs to the end, and without a watcher as before
+    assert harness._run([sys.executable, "-c", "print('INFO step:1 loss:0.5')"], log, watch=lambda text: None) > 0
+    assert harness._run([sys.executable, "-c", "print('ok')"], log) > 0 and log.read_text() == "ok\n"
 
 
 def test_sim_table_wrapper_passes_the_paper_settings_to_the_harness(tmp_path):

@@ -308,12 +308,33 @@ def _env() -> dict:
     return env
 
 
-def _run(cmd: list[str], log: Path) -> float:
+_WATCH_EVERY_S = 10.0
+
+
+def _run(cmd: list[str], log: Path, watch=None) -> float:
+    """Run ``cmd`` with its output in ``log``; its wall-clock. ``watch(log_text)``, if given, is called
+    every few seconds on the complete lines logged so far: a message back stops the process and is
+    raised (a retraining that already differs from the cell it redoes, :func:`retrain_for_growth`)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     logger.info("$ %s", " ".join(cmd))
     start = time.perf_counter()
     with open(log, "w") as out:
-        proc = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, env=_env())
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=_env())
+        try:
+            while True:
+                try:
+                    proc.wait(timeout=_WATCH_EVERY_S if watch is not None else None)
+                    break
+                except subprocess.TimeoutExpired:
+                    text = log.read_text(errors="replace")
+                    stop = watch(text[: text.rfind("\n") + 1])
+                    if stop:
+                        raise RuntimeError(f"{stop} (stopped {Path(cmd[0]).name} early; log {log})") from None
+        except BaseException:  # a refusal, an error in the watcher, Ctrl-C: the command does not run on
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            raise
     if proc.returncode != 0:
         tail = log.read_text()[-3000:]
         raise RuntimeError(f"{Path(cmd[0]).name} failed (exit {proc.returncode}); log {log}:\n{tail}")
@@ -467,13 +488,14 @@ def checkpoint_digest(checkpoint: Path) -> str | None:
 
 
 def train(
-    spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str, retrained_for: str | None = None
+    spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str, retrained_for: str | None = None,
+    watch=None,
 ) -> tuple[Path, dict, list[str]]:
     """Train (or reuse a finished training with identical flags); returns the checkpoint and the
     training's record (its own wall-clock and loss curve, kept with it, so a reusing cell reports them
     too, with ``reused: true``). ``retrained_for``: the finished cell this training redoes
     (:func:`retrain_for_growth`), kept in its record so that episodes are never added to that cell
-    from it unchecked."""
+    from it unchecked. ``watch``: see :func:`_run`."""
     out, cmd = train_command(spec, cell, clouds, work, device)
     done = out / "trajfm_train_done.json"
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
@@ -484,7 +506,7 @@ def train(
     if out.exists():
         shutil.rmtree(out)  # an interrupted training: start it again
     log = work / "logs" / cell.task / f"{out.name}_train.log"  # named like the training, not the cell
-    seconds = _run(cmd, log)
+    seconds = _run(cmd, log) if watch is None else _run(cmd, log, watch=watch)
     record = {"seconds": seconds, "command": cmd, "curve": training_curve(log.read_text(errors="replace"), log_freq)}
     if retrained_for is not None:
         record["retrained_for_growth"] = retrained_for
@@ -733,19 +755,22 @@ def retrain_for_growth(
     checkpoint and a record of the retraining and of each check (kept in the cell's ``retrainings``).
     A retraining already here (kept from an earlier try) is reused, and checked again.
 
-    The checks, each refusing with what differs (the cell's JSON is not touched; the new training
-    stays in the work dir, where a rerun into another ``--results_dir`` reuses it):
+    The checks, each refusing with what differs (the cell's JSON is not touched; a finished new
+    training stays in the work dir, where a rerun into another ``--results_dir`` reuses it):
 
     1. the demos: this machine's recording has the table fingerprints the cell trained on (cells
        that hashed file bytes, before 2026-12-17, cannot be compared here: checks 2-3 decide);
-    2. the loss curve: every value lerobot-train logged equals the recorded one;
+    2. the loss curve: every value lerobot-train logged equals the recorded one, compared while it
+       trains (a training that differs is stopped at its first differing line, not run to the end);
     3. the policy: the weights' sha256 equals the recorded ``checkpoint_sha256``, or, for cells that
        predate it, the cell's first evaluation batch (the episodes its first ``lerobot-eval`` ran
        together) evaluated again gives the same episodes, reward for reward, to the last digit.
 
-    Training is deterministic for a given CPU make and package versions (seen: the assembly ddpm
-    cell rerun on another VM, ``docs/results.md``); where it is not, the checks say so instead of
-    mixing two policies' episodes in one cell."""
+    Training is deterministic on one CPU model with the same packages (seen: the assembly ddpm cell
+    rerun on another Intel VM, the smoke grid retrained here), not across models (two AMD EPYC VMs of
+    other CPU models: the same logged losses, grad norms apart from step 480 of 2400; cells record
+    ``machine.cpu_id`` from 2026-12-20); where it is not, the checks say so instead of mixing two
+    policies' episodes in one cell."""
     name = cell.name
     clouds, data_times = prepare_data(spec, cell.task, work)
     fingerprint = recorded.get("data_fingerprint") or {}
@@ -759,18 +784,26 @@ def retrain_for_growth(
                 f"them would be another cell; rerun it into another --results_dir (report: 'Demo recordings')"
             )
         checks.append("demos: same table fingerprints")
-    checkpoint, training, train_cmd = train(spec, cell, clouds, work, device, retrained_for=name)
+    recorded_curve = recorded.get("train_curve") or []
+    log_freq = max(1, spec.steps // 20)
+
+    def differs(curve: list[dict]) -> str | None:
+        for now, then in zip(curve, recorded_curve):
+            if any(now.get(k) != v for k, v in then.items()):
+                return (f"{name}: retrained, but its loss curve differs from the cell's at step {then.get('step')} "
+                        f"(recorded {then}, now {now}): training does not reproduce on this machine; the cell is left as it was")  # fmt: skip
+        return None
+
+    # compared line by line while it trains: a training that differs is stopped at its first differing line
+    watch = (lambda text: differs(training_curve(text, log_freq))) if recorded_curve else None
+    checkpoint, training, train_cmd = train(spec, cell, clouds, work, device, retrained_for=name, watch=watch)
     kept = f"the new training stays in {checkpoint.parents[2]}; the cell is left as it was"
-    curve, recorded_curve = training.get("curve") or [], recorded.get("train_curve") or []
+    curve = training.get("curve") or []
     if recorded_curve:
         if len(curve) != len(recorded_curve):
             raise RuntimeError(f"{name}: retrained, but lerobot-train logged {len(curve)} loss lines, the cell {len(recorded_curve)}; {kept}")
-        for now, then in zip(curve, recorded_curve, strict=True):
-            if any(now.get(k) != v for k, v in then.items()):
-                raise RuntimeError(
-                    f"{name}: retrained, but its loss curve differs from the cell's at step {then.get('step')} "
-                    f"(recorded {then}, now {now}): training does not reproduce on this machine; {kept}"
-                )
+        if (why := differs(curve)) is not None:  # e.g. the last lines, logged after the last look
+            raise RuntimeError(why.replace("the cell is left as it was", kept))
         checks.append(f"loss curve: {len(curve)} logged lines equal")
     record = {"train_s": training.get("seconds"), "train_reused": training["reused"], "train_command": train_cmd,
               "data_s": data_times, "machine": None, "git_commit": git_commit(), "checks": checks}  # fmt: skip

@@ -224,7 +224,8 @@ def demo_recordings(cells: list[dict]) -> list[dict]:
         if fp.get("demos_rgbd_columns") and "columns" not in recording:
             recording["columns"] = fp["demos_rgbd_columns"]
         recording["cells"].append(Path(cell.get("_path", cell["cell"].get("name", "?"))).stem)
-        recording["processors"].add((cell.get("machine") or {}).get("processor") or "?")
+        machine = cell.get("machine") or {}  # the CPU's family / model / flags where recorded (cells from 2026-12-20)
+        recording["processors"].add(" ".join(filter(None, [machine.get("processor") or "?", machine.get("cpu_id")])))
     out = []
     for (task, num_demos, demo_seed), recordings in sorted(groups.items()):
         if len(recordings) > 1:

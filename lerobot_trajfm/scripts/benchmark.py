@@ -23,6 +23,7 @@ Examples::
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -223,9 +224,33 @@ def machine() -> dict:
     info = {"platform": platform.platform(), "processor": _cpu_model(), "torch": torch.__version__, "git_commit": git_commit()}
     info["threads"] = torch.get_num_threads()
     info["cpus"] = os.cpu_count()
+    # Which CPU exactly, and which of torch's kernels it runs: "AMD EPYC" alone names VMs whose
+    # trainings differ in the last digits (docs/results.md), so cells record family / model /
+    # stepping, a digest of the instruction-set flags, and torch's CPU capability (e.g. AVX512).
+    info["cpu_id"] = _cpu_id()
+    info["torch_cpu_capability"] = torch.backends.cpu.get_cpu_capability()
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name()
     return info
+
+
+def _cpu_id(cpuinfo: Path = Path("/proc/cpuinfo")) -> str | None:
+    """``family F model M stepping S flags <sha256 of its sorted flags, 8 hex>`` of the first CPU in
+    ``cpuinfo`` (None where there is none: not Linux, or no x86 fields)."""
+    try:
+        fields = {}
+        for line in Path(cpuinfo).read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if not key and fields:
+                break  # the first processor's block only
+            fields.setdefault(key, value.strip())
+    except OSError:
+        return None
+    if "cpu family" not in fields:
+        return None
+    flags = hashlib.sha256(" ".join(sorted(fields.get("flags", "").split())).encode()).hexdigest()[:8]
+    return f"family {fields['cpu family']} model {fields.get('model')} stepping {fields.get('stepping')} flags {flags}"
 
 
 def _cpu_model() -> str:
