@@ -668,6 +668,26 @@ def test_one_training_seed_on_two_recordings_is_two_trainings(tmp_path):
         report.summarise(report.load_cells(tmp_path))
 
 
+def test_report_leaves_out_other_json_files_and_names_a_broken_cell(tmp_path):
+    """A results dir may hold JSON that is not a cell (a recording's column fingerprints, notes):
+    the report leaves it out; a cell file without what every cell has is an error naming the file."""
+    (tmp_path / "trajfm.json").write_text(json.dumps(_fake_cell("trajfm", 2400, [True, False, True])))
+    (tmp_path / "demos_columns.json").write_text(json.dumps({"observation.state": {"sha256": "ab", "mean": [0.1]}}))
+    (tmp_path / "notes.json").write_text(json.dumps(["a list"]))
+    cells = report.load_cells(tmp_path)
+    assert [Path(c["_path"]).name for c in cells] == ["trajfm.json"]
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    assert [r["method"] for r in summary["rows"]] == ["trajfm"]
+    broken = _fake_cell("ddpm", 2400, [True])
+    del broken["grid"]
+    (tmp_path / "ddpm.json").write_text(json.dumps(broken))
+    with pytest.raises(ValueError, match=r"ddpm.json: a cell result without \['grid'\]"):
+        report.load_cells(tmp_path)
+    (tmp_path / "ddpm.json").write_text('{"cell": ')
+    with pytest.raises(ValueError, match=r"ddpm.json: not readable as JSON"):
+        report.load_cells(tmp_path)
+
+
 def test_single_budget_report_draws_no_budget_curve(tmp_path):
     (tmp_path / "a.json").write_text(json.dumps(_fake_cell("trajfm", 800, [True, False], curve=False)))
     report.run(report.ReportConfig(results_dir=tmp_path))

@@ -27,6 +27,7 @@ into the results directory; where a task has cells at more than one budget, also
 from __future__ import annotations
 
 import json
+import logging
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +41,8 @@ from .stats import (
     paired_ratio_of_means,
     wilson_interval,
 )
+
+logger = logging.getLogger(__name__)
 
 REFERENCE = "trajfm"
 
@@ -61,11 +64,23 @@ README_SECTION = "experiments"
 
 
 def load_cells(results_dir: Path) -> list[dict]:
+    """The cell results (``<cell>.json``) in ``results_dir``. Other JSON files there (the report's own,
+    a recording's column fingerprints, notes) are left out with a log line; a cell file missing what
+    every cell has is an error naming it."""
     cells = []
     for path in sorted(Path(results_dir).glob("*.json")):
         if path.name == "report.json":
             continue
-        cell = json.loads(path.read_text())
+        try:
+            cell = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"{path}: not readable as JSON ({err})") from err
+        if not isinstance(cell, dict) or "cell" not in cell:
+            logger.info("%s: not a cell result (no 'cell' field), left out of the report", path)
+            continue
+        missing = [k for k in ("grid", "episodes") if k not in cell]
+        if missing or not isinstance(cell["cell"], dict) or not {"task", "method", "seed"} <= cell["cell"].keys():
+            raise ValueError(f"{path}: a cell result without {missing or ['cell.task/method/seed']}; move it away or rerun the cell")
         cell["_path"] = str(path)
         cells.append(cell)
     return cells
