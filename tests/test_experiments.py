@@ -745,7 +745,7 @@ def test_training_marker_is_trusted_only_when_whole(tmp_path, monkeypatch):
     cell = harness.grid_cells(spec)[0]
     runs = []
 
-    def fake_run(cmd, log):  # stands in for lerobot-train: a checkpoint and a log with one loss line
+    def fake_run(cmd, log, watch=None):  # stands in for lerobot-train: a checkpoint and a log with one loss line
         out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
         (out / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
         log.parent.mkdir(parents=True, exist_ok=True)
@@ -771,7 +771,7 @@ def _fake_lerobot(monkeypatch, runs: list) -> None:
     """Stands in for lerobot-train (a checkpoint and one loss line) and lerobot-eval (episode i of
     ``--seed=S`` succeeds iff S + i is even, its reward S + i), recording each command."""
 
-    def fake_run(cmd, log):
+    def fake_run(cmd, log, watch=None):
         args = dict(a[2:].split("=", 1) for a in cmd[1:] if a.startswith("--") and "=" in a)
         out = Path(args["output_dir"])
         log.parent.mkdir(parents=True, exist_ok=True)

@@ -506,7 +506,7 @@ def train(
     if out.exists():
         shutil.rmtree(out)  # an interrupted training: start it again
     log = work / "logs" / cell.task / f"{out.name}_train.log"  # named like the training, not the cell
-    seconds = _run(cmd, log) if watch is None else _run(cmd, log, watch=watch)
+    seconds = _run(cmd, log, watch=watch)
     record = {"seconds": seconds, "command": cmd, "curve": training_curve(log.read_text(errors="replace"), log_freq)}
     if retrained_for is not None:
         record["retrained_for_growth"] = retrained_for
@@ -787,11 +787,11 @@ def retrain_for_growth(
     recorded_curve = recorded.get("train_curve") or []
     log_freq = max(1, spec.steps // 20)
 
-    def differs(curve: list[dict]) -> str | None:
+    def differs(curve: list[dict], then_: str = "the cell is left as it was") -> str | None:
         for now, then in zip(curve, recorded_curve):
             if any(now.get(k) != v for k, v in then.items()):
                 return (f"{name}: retrained, but its loss curve differs from the cell's at step {then.get('step')} "
-                        f"(recorded {then}, now {now}): training does not reproduce on this machine; the cell is left as it was")  # fmt: skip
+                        f"(recorded {then}, now {now}): training does not reproduce on this machine; {then_}")  # fmt: skip
         return None
 
     # compared line by line while it trains: a training that differs is stopped at its first differing line
@@ -802,11 +802,11 @@ def retrain_for_growth(
     if recorded_curve:
         if len(curve) != len(recorded_curve):
             raise RuntimeError(f"{name}: retrained, but lerobot-train logged {len(curve)} loss lines, the cell {len(recorded_curve)}; {kept}")
-        if (why := differs(curve)) is not None:  # e.g. the last lines, logged after the last look
-            raise RuntimeError(why.replace("the cell is left as it was", kept))
+        if (why := differs(curve, kept)) is not None:  # e.g. the last lines, logged after the last look
+            raise RuntimeError(why)
         checks.append(f"loss curve: {len(curve)} logged lines equal")
     record = {"train_s": training.get("seconds"), "train_reused": training["reused"], "train_command": train_cmd,
-              "data_s": data_times, "machine": None, "git_commit": git_commit(), "checks": checks}  # fmt: skip
+              "data_s": data_times, "git_commit": git_commit(), "checks": checks}  # fmt: skip
     digest, wanted = checkpoint_digest(checkpoint), recorded.get("checkpoint_sha256")
     if wanted is not None:
         if digest != wanted:
@@ -827,7 +827,7 @@ def retrain_for_growth(
         record["first_batch_eval"] = {"episodes": k, "eval_s": eval_s, "command": eval_cmd}
     from ..scripts.benchmark import machine
 
-    record["machine"], record["checkpoint_sha256"] = machine(), digest
+    record.update(machine=machine(), checkpoint_sha256=digest)
     logger.info("%s: retrained checkpoint is the cell's own (%s)", name, "; ".join(checks))
     return checkpoint, record
 
@@ -880,14 +880,15 @@ def grow_cell(
     if marker is None or marker.get("retrained_for_growth"):  # not the training that made the cell: check it
         if cell.checkpoint is not None:
             raise ValueError(f"{name}: an intermediate checkpoint's cell is not retrained; grow its training's last-checkpoint cell")
-        retrained, retraining = retrain_for_growth(spec, cell, recorded, work, device, runtime)
-        if retrained != checkpoint:
-            raise RuntimeError(f"{name}: retrained into {retrained}, not the recorded {checkpoint}")
-    elif recorded.get("checkpoint_sha256") not in (None, checkpoint_digest(checkpoint)):
-        raise RuntimeError(
-            f"{name}: the checkpoint here ({checkpoint}) has other weights than the cell recorded "
-            f"(sha256 {checkpoint_digest(checkpoint)}, recorded {recorded['checkpoint_sha256']}); the cell is left as it was"
-        )
+        checkpoint, retraining = retrain_for_growth(spec, cell, recorded, work, device, runtime)
+        digest = retraining["checkpoint_sha256"]
+    else:
+        digest = checkpoint_digest(checkpoint)
+        if recorded.get("checkpoint_sha256") not in (None, digest):
+            raise RuntimeError(
+                f"{name}: the checkpoint here ({checkpoint}) has other weights than the cell recorded "
+                f"(sha256 {digest}, recorded {recorded['checkpoint_sha256']}); the cell is left as it was"
+            )
     commit = git_commit()
     evaluation, eval_s, eval_cmd = evaluate(
         spec, cell, checkpoint, work, device, first=len(have), runtime=runtime
@@ -905,7 +906,7 @@ def grow_cell(
         "wall_clock_s": {**recorded.get("wall_clock_s", {}), "eval_s": sum(r["eval_s"] or 0 for r in runs) + eval_s},
         "evaluations": [*runs, _evaluation_record(added)],
         # the weights evaluated (cells before this field get it here, from the checkpoint they were grown from)
-        "checkpoint_sha256": recorded.get("checkpoint_sha256") or checkpoint_digest(checkpoint),
+        "checkpoint_sha256": recorded.get("checkpoint_sha256") or digest,
         **({"retrainings": [*recorded.get("retrainings", []), retraining]} if retraining else {}),
         "held_out": held_out_report(cell.task, recorded["demo_seeds"], [e["seed"] for e in episodes]),
         "episodes": episodes,
