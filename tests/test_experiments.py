@@ -851,6 +851,35 @@ def test_growing_a_cell_adds_only_the_missing_episodes(tmp_path, monkeypatch):
     assert (results / f"{name}.json").read_text() == saved and len(runs) == 4
 
 
+def test_ablation_cells_grow_with_their_own_episode_flag(tmp_path, monkeypatch):
+    """Ablation cells take --ablation_eval_episodes, not --eval_episodes: a 2-episode ablation cell
+    is left alone (and told how to grow) by --eval_episodes=5 --grow_eval=true, grows with
+    --ablation_eval_episodes=5, is refused as another budget without --grow_eval, and the flag is
+    checked like the others."""
+    runs = []
+    _fake_lerobot(monkeypatch, runs)
+    monkeypatch.setitem(harness.GRIDS, "smoke", replace(harness.GRIDS["smoke"], ablations=("no_vel",), ablation_eval_episodes=2))
+    results, work = tmp_path / "results", tmp_path / "work"
+    name = "drawer-open-v3__no_vel__seed0"
+    cfg = harness.ExperimentConfig(grid="smoke", results_dir=results, work_dir=work, cells=[name])
+    assert harness.run(cfg) == {name: "ran"} and len(runs) == 2
+    assert "--policy.lambda_vel=0" in runs[0]
+    saved = (results / f"{name}.json").read_text()
+    assert harness.run(replace(cfg, eval_episodes=5, grow_eval=True)) == {name: "finished earlier"} and len(runs) == 2
+    with pytest.raises(ValueError, match=r"eval_episodes: recorded 2, asked 5.*--grow_eval=true"):
+        harness.run(replace(cfg, ablation_eval_episodes=5))
+    assert (results / f"{name}.json").read_text() == saved
+    grow = replace(cfg, ablation_eval_episodes=5, grow_eval=True)
+    assert harness.run(replace(grow, dry_run=True)) == {name: "to grow (2 of 5 episodes)"}
+    assert harness.run(grow) == {name: "grew"}
+    assert len(runs) == 3 and Path(runs[-1][0]).name == "lerobot-eval" and "--seed=100002" in runs[-1]
+    grown = json.loads((results / f"{name}.json").read_text())
+    assert [e["seed"] for e in grown["episodes"]] == [100000 + i for i in range(5)]
+    assert grown["cell"]["eval_episodes"] == 5 and grown["cell"]["method"] == "no_vel"
+    with pytest.raises(ValueError, match="--ablation_eval_episodes must be >= 1"):
+        harness.run(harness.ExperimentConfig(grid="fr3_long_horizon_cpu", ablation_eval_episodes=0, dry_run=True))
+
+
 def test_growing_a_cell_whose_checkpoint_is_gone_retrains_it_and_proves_it_is_the_same(tmp_path, monkeypatch):
     """--grow_retrain=true: a cell whose checkpoint went with another machine is trained again, and
     episodes are added only if the new checkpoint is the cell's own: the same demos, the same loss

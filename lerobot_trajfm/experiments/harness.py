@@ -12,6 +12,8 @@ real ``lerobot-train`` + ``lerobot-eval``, written as one JSON per finished cell
     lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu --steps=2400 --eval_checkpoints='[800,1600]'
     # 20-episode cells grown to 50 from their kept checkpoints (seeds 100020.. added, 0-19 kept)
     lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu --steps=2400 --eval_episodes=50 --grow_eval=true
+    # ... the ablation cells too (their count is --ablation_eval_episodes, the grid's 20)
+    lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu --steps=2400 --ablation_eval_episodes=50 --grow_eval=true
     # ... also cells whose checkpoints went with another machine: trained again, checked to be the same
     lerobot-trajfm-experiment --grid=metaworld_cpu --steps=2400 --eval_episodes=50 --grow_eval=true --grow_retrain=true
 
@@ -208,6 +210,9 @@ class ExperimentConfig:
     # 1.0 is the paper's: pass it with --preset=paper on a GPU).
     aux_batch_fraction: float | None = None
     eval_episodes: int | None = None
+    # Evaluation episodes of the ablation cells (None: the grid's, 20); --eval_episodes sets the
+    # methods' cells only, so with --grow_eval=true this is the flag that grows an ablation cell.
+    ablation_eval_episodes: int | None = None
     # The grid's methods instead of its own (None: the grid's), e.g. '[trajfm@rk4_1,trajfm@euler_4]'
     # for the closed-loop NFE study on the grid's trainings (same work_dir: trainings are reused).
     methods: list[str] | None = None
@@ -243,7 +248,7 @@ def check_spec(spec: GridSpec) -> None:
     runs, with the flag to fix in the error."""
     for method in (*spec.methods, *spec.ablations):
         method_flags(method)  # a clear error for an unknown name
-    for name in ("num_demos", "steps", "batch_size", "eval_episodes", "num_points"):
+    for name in ("num_demos", "steps", "batch_size", "eval_episodes", "ablation_eval_episodes", "num_points"):
         if getattr(spec, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(spec, name)}")
     if not spec.seeds or len(set(spec.seeds)) != len(spec.seeds) or any(s < 0 for s in spec.seeds):
@@ -925,6 +930,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
     overrides = {
         "steps": cfg.steps, "num_demos": cfg.num_demos, "batch_size": cfg.batch_size, "preset": cfg.preset,
         "num_points": cfg.num_points, "aux_batch_fraction": cfg.aux_batch_fraction, "eval_episodes": cfg.eval_episodes,
+        "ablation_eval_episodes": cfg.ablation_eval_episodes,
         "methods": None if cfg.methods is None else tuple(cfg.methods),
         "seeds": None if cfg.seeds is None else tuple(cfg.seeds),
         "eval_checkpoints": None if cfg.eval_checkpoints is None else tuple(cfg.eval_checkpoints),
@@ -973,6 +979,10 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
         if recorded is not None:
             status[cell.name] = "finished earlier"
             logger.info("[%d/%d] %s: finished earlier, skipped", i, len(cells), cell.name)
+            if cfg.grow_eval and cell.method in spec.ablations and have < spec.eval_episodes:
+                logger.info("  %s is an ablation cell: its episodes are --ablation_eval_episodes (%d), not "
+                            "--eval_episodes; pass --ablation_eval_episodes=%d to grow it", cell.name,
+                            spec.ablation_eval_episodes, spec.eval_episodes)  # fmt: skip
             continue
         if cfg.dry_run:
             status[cell.name] = "to do"
