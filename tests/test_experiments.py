@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import shutil
 import sys
@@ -851,7 +852,7 @@ def test_growing_a_cell_adds_only_the_missing_episodes(tmp_path, monkeypatch):
     assert (results / f"{name}.json").read_text() == saved and len(runs) == 4
 
 
-def test_ablation_cells_grow_with_their_own_episode_flag(tmp_path, monkeypatch):
+def test_ablation_cells_grow_with_their_own_episode_flag(tmp_path, monkeypatch, caplog):
     """Ablation cells take --ablation_eval_episodes, not --eval_episodes: a 2-episode ablation cell
     is left alone (and told how to grow) by --eval_episodes=5 --grow_eval=true, grows with
     --ablation_eval_episodes=5, is refused as another budget without --grow_eval, and the flag is
@@ -865,8 +866,10 @@ def test_ablation_cells_grow_with_their_own_episode_flag(tmp_path, monkeypatch):
     assert harness.run(cfg) == {name: "ran"} and len(runs) == 2
     assert "--policy.lambda_vel=0" in runs[0]
     saved = (results / f"{name}.json").read_text()
-    assert harness.run(replace(cfg, eval_episodes=5, grow_eval=True)) == {name: "finished earlier"} and len(runs) == 2
-    with pytest.raises(ValueError, match=r"eval_episodes: recorded 2, asked 5.*--grow_eval=true"):
+    with caplog.at_level(logging.INFO, logger=harness.logger.name):
+        assert harness.run(replace(cfg, eval_episodes=5, grow_eval=True)) == {name: "finished earlier"} and len(runs) == 2
+    assert f"{name} is an ablation cell" in caplog.text and "pass --ablation_eval_episodes=5 to grow it" in caplog.text
+    with pytest.raises(ValueError, match=r"eval_episodes \(--ablation_eval_episodes\): recorded 2, asked 5.*--grow_eval=true"):
         harness.run(replace(cfg, ablation_eval_episodes=5))
     assert (results / f"{name}.json").read_text() == saved
     grow = replace(cfg, ablation_eval_episodes=5, grow_eval=True)

@@ -285,7 +285,8 @@ def resume_conflicts(path: Path, spec: GridSpec, cell: Cell, grow: bool = False)
         if recorded_as.get(name) is not None and recorded_as[name] != asked[name]:
             if grow and name == "eval_episodes" and recorded_as[name] < asked[name]:
                 continue
-            out.append(f"{name}: recorded {recorded_as[name]!r}, asked {asked[name]!r}")
+            label = "eval_episodes (--ablation_eval_episodes)" if name == "eval_episodes" and cell.method in spec.ablations else name
+            out.append(f"{label}: recorded {recorded_as[name]!r}, asked {asked[name]!r}")
     return out
 
 
