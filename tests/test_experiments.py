@@ -669,6 +669,45 @@ def test_one_training_seed_on_two_recordings_is_two_trainings(tmp_path):
         report.summarise(report.load_cells(tmp_path))
 
 
+def test_a_training_with_two_candidate_partners_is_compared_with_their_mean(tmp_path):
+    """trajfm seed 1 on an Intel recording, ddpm seed 1 on two AMD recordings: neither ddpm
+    training is its partner (no shared recording or CPU make), so trajfm's episodes meet the mean of
+    both ddpm trainings on each evaluation seed, as one cluster, instead of leaving seed 1 out of
+    the comparison; the pairs of seed 0 (one recording) stay one to one."""
+
+    def cell(method, seed, rgbd, processor, successes, rewards):
+        c = _fake_cell(method, 2400, successes, seed=seed)
+        c["grid"].update(num_demos=50, demo_seed=0)
+        c["data_fingerprint"] = {"demos_rgbd": rgbd, "demos_pointclouds": rgbd[::-1], "fingerprint_of": "table content"}
+        c["machine"] = {"processor": processor}
+        for e, r in zip(c["episodes"], rewards, strict=True):
+            e["sum_reward"] = r
+        return c
+
+    amd, intel = "AMD EPYC", "Intel(R) Xeon(R) Processor"
+    cells = {
+        "trajfm_s0": cell("trajfm", 0, "aaaaaaaaaa", amd, [False, False], [1.0, 1.0]),
+        "ddpm_s0": cell("ddpm", 0, "aaaaaaaaaa", amd, [True, False], [2.0, 2.0]),
+        "trajfm_s1": cell("trajfm", 1, "bbbbbbbbbb", intel, [True, True], [3.0, 3.0]),
+        "ddpm_s1_a": cell("ddpm", 1, "aaaaaaaaaa", amd, [True, False], [4.0, 2.0]),
+        "ddpm_s1_c": cell("ddpm", 1, "cccccccccc", amd, [False, False], [2.0, 0.0]),
+    }
+    for name, c in cells.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(c))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    d = {(p["a"], p["b"]): p for p in summary["pairs"]}[("trajfm", "ddpm")]
+    # seed 0: 0 - 1 and 0 - 0; seed 1 against ddpm's mean per evaluation seed: 1 - 0.5 and 1 - 0
+    assert d["minus_this_success_pct"]["n_pairs"] == 4 and d["minus_this_success_pct"]["n_clusters"] == 2
+    assert d["minus_this_success_pct"]["mean"] == pytest.approx(100 * (-1 + 0 + 0.5 + 1) / 4)
+    # rewards: trajfm 1, 1, 3, 3 against ddpm 2, 2, (4 + 2) / 2, (2 + 0) / 2
+    assert d["over_this_reward_ratio"]["ratio"] == pytest.approx(8 / 8)
+    assert d["trainings_paired"] == {"0": "0", "1": "1 (demos aaaaaaaa) + 1 (demos cccccccc)"}
+    # the main table's trajfm column is the same comparison
+    rows = {r["method"]: r for r in summary["rows"]}
+    assert rows["ddpm"]["trainings"] == ["0", "1 (demos aaaaaaaa)", "1 (demos cccccccc)"]
+    assert rows["ddpm"]["trajfm_minus_this_success_pct"]["mean"] == pytest.approx(d["minus_this_success_pct"]["mean"])
+
+
 def test_report_leaves_out_other_json_files_and_names_a_broken_cell(tmp_path):
     """A results dir may hold JSON that is not a cell (a recording's column fingerprints, notes):
     the report leaves it out; a cell file without what every cell has is an error naming the file."""

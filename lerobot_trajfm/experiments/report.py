@@ -320,40 +320,57 @@ def _by_method(rows: dict) -> dict[tuple[str, str], list[dict]]:
     return {k: v for k, v in sorted(out.items()) if len(v) > 1}
 
 
-def match_trainings(a: dict, b: dict) -> dict[str, str]:
-    """Which training of row ``b`` each training of row ``a`` is paired with: the one of the same
-    training seed, and where a row has that seed on several recordings of the demos, the one on
-    the same recording, else on the same CPU make, else the only one left on each side (a
-    training with no unambiguous partner stays unpaired). Keys and values are the rows'
-    ``trainings`` labels."""
-    out: dict[str, str] = {}
+def match_trainings(a: dict, b: dict) -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
+    """Which trainings of row ``a`` are compared with which of row ``b``: each with the one of the
+    same training seed, and where a row has that seed on several recordings of the demos, the one
+    on the same recording, else on the same CPU make, else the only one left on each side. Where
+    a seed still has trainings left on both sides with no unambiguous partner (e.g. one training
+    on an Intel recording against two on two AMD recordings), all of them are compared as one
+    group: each side's outcome on an evaluation seed is the mean over its trainings there, rather
+    than dropping the episodes or picking a partner at will. Each entry is ``(a's labels, b's
+    labels)``, one label each except for such a group; labels are the rows' ``trainings``."""
+    out: list[tuple[tuple[str, ...], tuple[str, ...]]] = []
     seeds = {t[0] for t in a["_trainings"].values()} & {t[0] for t in b["_trainings"].values()}
     criteria = (lambda x, y: x[1] == y[1], lambda x, y: x[2] is not None and x[2] == y[2], lambda x, y: True)
     for seed in sorted(seeds):
         left_a = {la: t for la, t in a["_trainings"].items() if t[0] == seed}
         left_b = {lb: t for lb, t in b["_trainings"].items() if t[0] == seed}
         for same in criteria:
+            paired: dict[str, str] = {}
             for la in sorted(left_a):  # pair la only where neither side has a second candidate
                 partners = [lb for lb in left_b if same(left_a[la], left_b[lb])]
                 if len(partners) == 1 and [o for o in left_a if same(left_a[o], left_b[partners[0]])] == [la]:
-                    out[la] = partners[0]
-            left_a = {la: t for la, t in left_a.items() if la not in out}
-            left_b = {lb: t for lb, t in left_b.items() if lb not in out.values()}
-    return out
+                    paired[la] = partners[0]
+            out += [((la,), (lb,)) for la, lb in paired.items()]
+            left_a = {la: t for la, t in left_a.items() if la not in paired}
+            left_b = {lb: t for lb, t in left_b.items() if lb not in paired.values()}
+        if left_a and left_b:
+            out.append((tuple(sorted(left_a)), tuple(sorted(left_b))))
+    return sorted(out)
+
+
+def _group_outcomes(row: dict, labels: tuple[str, ...], outcome: str) -> dict[int, float]:
+    """``outcome`` per evaluation seed, the mean over the trainings ``labels`` that have the seed."""
+    values: dict[int, list[float]] = defaultdict(list)
+    for (label, ev), e in row["_by_episode"].items():
+        if label in labels:
+            values[ev].append(float(e[outcome]))
+    return {ev: sum(v) / len(v) for ev, v in values.items()}
 
 
 def _compare(a: dict, b: dict) -> dict:
     """``a`` against ``b`` on the (training seed, evaluation seed) episodes both have, clustered
-    by training seed (trainings paired by :func:`match_trainings`): success difference (and S1,
+    by training seed (trainings matched by :func:`match_trainings`): success difference (and S1,
     progress where both have them) in points, and the ratio of mean rewards (``a / b``; the
     comparison item 4 of the protocol asks for, since MetaWorld v3's reward scale is not the
     paper's v2 one). Empty if they share no episode."""
     match = match_trainings(a, b)
-    b_eps = {(la, ev): b["_by_episode"][(lb, ev)] for la, lb in match.items()
-             for (label, ev) in b["_by_episode"] if label == lb}  # fmt: skip
-    a_eps = {key: e for key, e in a["_by_episode"].items() if key[0] in match}
-    shared = set(a_eps) & set(b_eps)
-    if not shared:
+
+    def per_pair(row: dict, side: int, outcome: str) -> dict:
+        return {(" + ".join(group[0]), ev): v for group in match
+                for ev, v in _group_outcomes(row, group[side], outcome).items()}  # fmt: skip
+
+    if not set(per_pair(a, 0, "success")) & set(per_pair(b, 1, "success")):
         return {}
     outcomes = {"success": "minus_this_success_pct"}
     if "s1_pct" in a and "s1_pct" in b:
@@ -361,18 +378,17 @@ def _compare(a: dict, b: dict) -> dict:
     if "progress_mean" in a and "progress_mean" in b:
         outcomes["progress"] = "minus_this_progress_pct"  # in points of progress, x 100
     out = {}
-    for outcome, name in outcomes.items():
-        x = {key: float(e[outcome]) for key, e in a_eps.items()}
-        y = {key: float(e[outcome]) for key, e in b_eps.items()}
+    for outcome, name in {**outcomes, "sum_reward": None}.items():
+        x, y = per_pair(a, 0, outcome), per_pair(b, 1, outcome)
+        if name is None:
+            ratio = paired_ratio_of_means(x, y, cluster=lambda key: key[0])
+            if ratio is not None:
+                out["over_this_reward_ratio"] = ratio
+            continue
         d = paired_difference(x, y, cluster=lambda key: key[0])
         out[name] = {k: (v if k.startswith("n_") else 100 * v) for k, v in d.items()}
-    x = {key: e["sum_reward"] for key, e in a_eps.items()}
-    y = {key: e["sum_reward"] for key, e in b_eps.items()}
-    ratio = paired_ratio_of_means(x, y, cluster=lambda key: key[0])
-    if ratio is not None:
-        out["over_this_reward_ratio"] = ratio
-    if any(a["_trainings"][la][1] != b["_trainings"][lb][1] for la, lb in match.items()):
-        out["trainings_paired"] = {la: lb for la, lb in sorted(match.items())}
+    if any(len(ga) > 1 or len(gb) > 1 or a["_trainings"][ga[0]][1] != b["_trainings"][gb[0]][1] for ga, gb in match):
+        out["trainings_paired"] = {" + ".join(ga): " + ".join(gb) for ga, gb in match}
     return out
 
 
