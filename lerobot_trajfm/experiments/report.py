@@ -360,7 +360,7 @@ def _group_outcomes(row: dict, labels: tuple[str, ...], outcome: str) -> dict[in
 
 def _compare(a: dict, b: dict) -> dict:
     """``a`` against ``b`` on the (training seed, evaluation seed) episodes both have, clustered
-    by training seed (trainings matched by :func:`match_trainings`): success difference (and S1,
+    by training (matched by :func:`match_trainings`, a group of them one cluster): success difference (and S1,
     progress where both have them) in points, and the ratio of mean rewards (``a / b``; the
     comparison item 4 of the protocol asks for, since MetaWorld v3's reward scale is not the
     paper's v2 one). Empty if they share no episode."""
@@ -378,15 +378,13 @@ def _compare(a: dict, b: dict) -> dict:
     if "progress_mean" in a and "progress_mean" in b:
         outcomes["progress"] = "minus_this_progress_pct"  # in points of progress, x 100
     out = {}
-    for outcome, name in {**outcomes, "sum_reward": None}.items():
-        x, y = per_pair(a, 0, outcome), per_pair(b, 1, outcome)
-        if name is None:
-            ratio = paired_ratio_of_means(x, y, cluster=lambda key: key[0])
-            if ratio is not None:
-                out["over_this_reward_ratio"] = ratio
-            continue
-        d = paired_difference(x, y, cluster=lambda key: key[0])
+    for outcome, name in outcomes.items():
+        d = paired_difference(per_pair(a, 0, outcome), per_pair(b, 1, outcome), cluster=lambda key: key[0])
         out[name] = {k: (v if k.startswith("n_") else 100 * v) for k, v in d.items()}
+    rewards = per_pair(a, 0, "sum_reward"), per_pair(b, 1, "sum_reward")
+    ratio = paired_ratio_of_means(*rewards, cluster=lambda key: key[0])
+    if ratio is not None:
+        out["over_this_reward_ratio"] = ratio
     if any(len(ga) > 1 or len(gb) > 1 or a["_trainings"][ga[0]][1] != b["_trainings"][gb[0]][1] for ga, gb in match):
         out["trainings_paired"] = {" + ".join(ga): " + ".join(gb) for ga, gb in match}
     return out
