@@ -591,8 +591,9 @@ def test_cells_on_another_recording_of_the_demos_are_flagged(tmp_path):
 
 def test_report_says_which_columns_two_recordings_differ_in(tmp_path):
     """With column fingerprints (cells from 2026-12-19 on), the warning names the differing
-    columns and how far apart their means are; columns with equal hashes are not listed, and a
-    recording without column fingerprints gives no column verdict."""
+    columns and how far apart their means are; columns with equal hashes are not listed; a
+    recording without column fingerprints is left out of the verdict (which then names the
+    recordings it compared), and with fewer than two that have them there is none."""
 
     def cell(method, seed, rgbd, columns):
         c = _fake_cell(method, 2400, [True, False], seed=seed)
@@ -615,9 +616,22 @@ def test_report_says_which_columns_two_recordings_differ_in(tmp_path):
     assert all("columns" not in r for r in group["recordings"])  # the verdict, not the raw hashes
     text = (tmp_path / "report.md").read_text()
     assert "columns that differ: action (means up to 0.05 apart), observation.images.top_depth" in text
+    assert "columns_compared_between" not in group
+    # a third recording whose cell predates column fingerprints: the verdict is between the two that
+    # have them, and says so
+    (tmp_path / "flowpolicy_s0.json").write_text(json.dumps(cell("flowpolicy", 0, "cccc", None)))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    [group] = summary["demo_recordings"]
+    assert len(group["recordings"]) == 3
+    assert group["differing_columns"].keys() == {"action", "observation.images.top_depth"}
+    assert group["columns_compared_between"] == ["aaaa", "bbbb"]
+    assert ("columns that differ (between the 2 recordings with column fingerprints, rgbd aaaa, bbbb; the others' "
+            "cells predate them): action (means up to 0.05 apart)") in (tmp_path / "report.md").read_text()
+    # only one recording with column fingerprints: nothing to compare them with
     (tmp_path / "ddpm_s0.json").write_text(json.dumps(cell("ddpm", 0, "bbbb", None)))  # an older cell
     summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
     assert summary["demo_recordings"][0]["differing_columns"] is None
+    assert "columns_compared_between" not in summary["demo_recordings"][0]
     assert "columns that differ" not in (tmp_path / "report.md").read_text()
 
 

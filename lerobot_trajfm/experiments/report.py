@@ -249,17 +249,22 @@ def demo_recordings(cells: list[dict]) -> list[dict]:
             listed = sorted(listed, key=lambda r: (-len(r["cells"]), r["demos_rgbd"]))
             for r in listed:
                 r.pop("columns", None)
-            out.append({"task": task, "num_demos": num_demos, "demo_seed": demo_seed, "recordings": listed,
-                        "differing_columns": differing_columns([r.get("columns") for r in recordings.values()])})  # fmt: skip
+            with_columns = sorted(rgbd for rgbd, r in recordings.items() if r.get("columns"))
+            entry = {"task": task, "num_demos": num_demos, "demo_seed": demo_seed, "recordings": listed,
+                     "differing_columns": differing_columns([recordings[rgbd]["columns"] for rgbd in with_columns])}
+            if entry["differing_columns"] is not None and len(with_columns) < len(recordings):
+                entry["columns_compared_between"] = with_columns  # the others predate column fingerprints
+            out.append(entry)
     return out
 
 
 def differing_columns(recordings: list[dict | None]) -> dict[str, float | None] | None:
     """The columns whose content differs between recordings (their ``demos_rgbd_columns``), each
     with the largest difference between the recordings' per-dimension means (None for columns
-    without means, e.g. depth images); None unless every recording has column fingerprints
-    (cells from before 2026-12-19 have none)."""
-    if not recordings or any(not r for r in recordings):
+    without means, e.g. depth images); None unless at least two recordings are given and each has
+    column fingerprints (cells from before 2026-12-19 have none: :func:`demo_recordings` passes
+    only the recordings that have them, and names them where others were left out)."""
+    if len(recordings) < 2 or any(not r for r in recordings):
         return None
     out = {}
     for name in sorted(set().union(*recordings)):
@@ -291,7 +296,10 @@ def format_recordings_markdown(summary: dict) -> str:
         if differing is not None:
             listed = ", ".join(name if gap is None else f"{name} (means up to {gap:.2g} apart)"
                                for name, gap in differing.items())  # fmt: skip
-            lines.append(f"  - columns that differ: {listed or 'none'}")
+            between = group.get("columns_compared_between")
+            scope = "" if not between else (f" (between the {len(between)} recordings with column fingerprints, rgbd "
+                                            f"{', '.join(between)}; the others' cells predate them)")  # fmt: skip
+            lines.append(f"  - columns that differ{scope}: {listed or 'none'}")
     return "\n".join(lines)
 
 
