@@ -635,6 +635,40 @@ def test_report_says_which_columns_two_recordings_differ_in(tmp_path):
     assert "columns that differ" not in (tmp_path / "report.md").read_text()
 
 
+def test_a_recordings_column_file_stands_for_its_cells_without_columns(tmp_path):
+    """An older recording made again on another machine with the same table fingerprint: its
+    ``demos_columns.json`` gives the columns its cells lack, in the results dir or an --include'd
+    one; a column file that is not one is an error naming it."""
+
+    def cell(method, rgbd, columns=None):
+        c = _fake_cell(method, 2400, [True, False], seed=0)
+        c["data_fingerprint"] = {"demos_rgbd": rgbd, "demos_pointclouds": rgbd[::-1], "fingerprint_of": "table content"}
+        if columns is not None:
+            c["data_fingerprint"]["demos_rgbd_columns"] = columns
+        return c
+
+    a = {"action": {"sha256": "a1", "mean": [0.5, -0.25]}, "observation.state": {"sha256": "s1", "mean": [1.0]}}
+    b = {**a, "action": {"sha256": "a2", "mean": [0.5, -0.2]}}
+    old, new = tmp_path / "old", tmp_path / "new"
+    old.mkdir(), new.mkdir()
+    (old / "trajfm_s0.json").write_text(json.dumps(cell("trajfm", "aaaa")))  # predates column fingerprints
+    (new / "ddpm_s0.json").write_text(json.dumps(cell("ddpm", "bbbb", b)))
+    cfg = report.ReportConfig(results_dir=new, include=[old], plot=False)
+    assert report.run(cfg)["demo_recordings"][0]["differing_columns"] is None  # no columns for aaaa yet
+    fp = {"demos_rgbd": "aaaa", "demos_pointclouds": "aaaa"[::-1], "fingerprint_of": "table content", "demos_rgbd_columns": a}
+    (old / "demos_columns.json").write_text(json.dumps({"what": "aaaa recorded again", "data_fingerprint": fp}))
+    [group] = report.run(cfg)["demo_recordings"]
+    assert group["differing_columns"] == {"action": pytest.approx(0.05)}
+    assert "columns_compared_between" not in group
+    assert "columns that differ: action (means up to 0.05 apart)" in (new / "report.md").read_text()
+    # a column file for a recording no cell trained on changes nothing
+    (new / "demos_columns.json").write_text(json.dumps({"data_fingerprint": {**fp, "demos_rgbd": "cccc"}}))
+    assert report.run(cfg)["demo_recordings"] == [group]
+    (old / "demos_columns.json").write_text(json.dumps({"data_fingerprint": {"demos_rgbd": "aaaa"}}))
+    with pytest.raises(ValueError, match=r"old/demos_columns.json: no data_fingerprint with demos_rgbd"):
+        report.run(cfg)
+
+
 def test_one_training_seed_on_two_recordings_is_two_trainings(tmp_path):
     """A method trained at seed 0 on the AMD recording and again on the Intel one: two trainings
     (both counted, labelled by recording), not the same training twice; each is paired with the
@@ -726,7 +760,9 @@ def test_report_leaves_out_other_json_files_and_names_a_broken_cell(tmp_path):
     """A results dir may hold JSON that is not a cell (a recording's column fingerprints, notes):
     the report leaves it out; a cell file without what every cell has is an error naming the file."""
     (tmp_path / "trajfm.json").write_text(json.dumps(_fake_cell("trajfm", 2400, [True, False, True])))
-    (tmp_path / "demos_columns.json").write_text(json.dumps({"observation.state": {"sha256": "ab", "mean": [0.1]}}))
+    columns = {"demos_rgbd": "aaaa", "fingerprint_of": "table content",
+               "demos_rgbd_columns": {"observation.state": {"sha256": "ab", "mean": [0.1]}}}  # fmt: skip
+    (tmp_path / "demos_columns.json").write_text(json.dumps({"what": "a recording's columns", "data_fingerprint": columns}))
     (tmp_path / "notes.json").write_text(json.dumps(["a list"]))
     cells = report.load_cells(tmp_path)
     assert [Path(c["_path"]).name for c in cells] == ["trajfm.json"]

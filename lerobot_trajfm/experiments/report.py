@@ -86,6 +86,27 @@ def load_cells(results_dir: Path) -> list[dict]:
     return cells
 
 
+RECORDING_COLUMNS_FILE = "demos_columns.json"
+
+
+def load_recording_columns(results_dir: Path) -> dict[str, dict]:
+    """Column fingerprints of recordings, from ``demos_columns.json`` in ``results_dir`` (written
+    where a recording was made again, or before its cells carried them: ``{"data_fingerprint":
+    {"demos_rgbd": ..., "fingerprint_of": "table content", "demos_rgbd_columns": {...}}, ...}``),
+    keyed by the recording's table fingerprint; empty if there is none. A recording's columns
+    follow from its table content, so they stand for every cell with that fingerprint."""
+    path = Path(results_dir) / RECORDING_COLUMNS_FILE
+    if not path.exists():
+        return {}
+    try:
+        fp = json.loads(path.read_text()).get("data_fingerprint") or {}
+    except (OSError, json.JSONDecodeError, AttributeError) as err:
+        raise ValueError(f"{path}: not a recording's column file ({err})") from err
+    if fp.get("fingerprint_of") != "table content" or not fp.get("demos_rgbd") or not fp.get("demos_rgbd_columns"):
+        raise ValueError(f"{path}: no data_fingerprint with demos_rgbd, fingerprint_of='table content' and demos_rgbd_columns")
+    return {fp["demos_rgbd"]: fp["demos_rgbd_columns"]}
+
+
 def _demos(cell: dict) -> tuple[int, int]:
     """(number of demos, demo seed) the cell trained on: cells on other demos are other data.
     0 demos: a cell written before the harness recorded them (shown as "?")."""
@@ -137,7 +158,10 @@ def _replicate_labels(members: list[dict]) -> list[str]:
             else f"{c['cell']['seed']} (demos {_recording(c)[:8]})" for c in members]  # fmt: skip
 
 
-def summarise(cells: list[dict]) -> dict:
+def summarise(cells: list[dict], recording_columns: dict[str, dict] | None = None) -> dict:
+    """The report's rows, pairs of methods, budget pairs and demo recordings over ``cells``;
+    ``recording_columns`` (:func:`load_recording_columns`) supplies column fingerprints for
+    recordings whose cells carry none."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
     seen: dict[tuple, str] = {}
     for cell in cells:
@@ -215,17 +239,18 @@ def summarise(cells: list[dict]) -> dict:
     for row in rows.values():
         del row["_by_episode"], row["_trainings"]
     return {"rows": list(rows.values()), "pairs": pairs, "budget_pairs": budget_pairs,
-            "demo_recordings": demo_recordings(cells)}  # fmt: skip
+            "demo_recordings": demo_recordings(cells, recording_columns)}  # fmt: skip
 
 
-def demo_recordings(cells: list[dict]) -> list[dict]:
+def demo_recordings(cells: list[dict], recording_columns: dict[str, dict] | None = None) -> list[dict]:
     """The (task, demos) whose cells trained on more than one recording of the same demo seeds:
     their demos' frame tables differ in content (``data_fingerprint["demos_rgbd"]``; e.g. recorded
     on CPUs that round differently), so the report's pairs across them compare the same seeds, not
     the same data. One entry per such (task, demos), each recording with its fingerprint, the
     fingerprints of the clouds built from it (several for several point counts), cells and CPUs.
     Cells from before the content fingerprint (bytes hashed, which differ between any two
-    recordings) are left out of the check."""
+    recordings) are left out of the check. A recording's column fingerprints come from its cells,
+    else from ``recording_columns`` (by table fingerprint)."""
     groups: dict[tuple, dict[tuple, dict]] = defaultdict(dict)
     for cell in cells:
         fp = cell.get("data_fingerprint") or {}
@@ -236,8 +261,9 @@ def demo_recordings(cells: list[dict]) -> list[dict]:
             fp["demos_rgbd"], {"demos_rgbd": fp["demos_rgbd"], "demos_pointclouds": set(), "cells": [], "processors": set()}
         )
         recording["demos_pointclouds"].add(fp["demos_pointclouds"])
-        if fp.get("demos_rgbd_columns") and "columns" not in recording:
-            recording["columns"] = fp["demos_rgbd_columns"]
+        columns = fp.get("demos_rgbd_columns") or (recording_columns or {}).get(fp["demos_rgbd"])
+        if columns and "columns" not in recording:
+            recording["columns"] = columns
         recording["cells"].append(Path(cell.get("_path", cell["cell"].get("name", "?"))).stem)
         machine = cell.get("machine") or {}  # the CPU's family / model / flags where recorded (cells from 2026-12-20)
         recording["processors"].add(" ".join(filter(None, [machine.get("processor") or "?", machine.get("cpu_id")])))
@@ -684,13 +710,15 @@ def run(cfg: ReportConfig) -> dict:
     if cfg.readme is not None:
         _readme_text(Path(cfg.readme))  # fail before writing anything
     cells = load_cells(cfg.results_dir)
+    columns = load_recording_columns(cfg.results_dir)
     for extra in cfg.include:
         if not Path(extra).is_dir():
             raise FileNotFoundError(f"--include: no results directory {extra}")
         cells += load_cells(extra)
+        columns.update(load_recording_columns(extra))
     if not cells:
         raise FileNotFoundError(f"no cell results (*.json) in {[cfg.results_dir, *cfg.include]}")
-    summary = summarise(cells)
+    summary = summarise(cells, columns)
     summary["sources"] = sorted({str(Path(c["_path"]).parent) for c in cells})
     markdown = format_markdown(summary)
     out = Path(cfg.results_dir)
