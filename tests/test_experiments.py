@@ -648,7 +648,7 @@ def test_a_recordings_column_file_stands_for_its_cells_without_columns(tmp_path)
         return c
 
     a = {"action": {"sha256": "a1", "mean": [0.5, -0.25]}, "observation.state": {"sha256": "s1", "mean": [1.0]}}
-    b = {**a, "action": {"sha256": "a2", "mean": [0.5, -0.2]}}
+    b = {**a, "action": {"sha256": "a2", "mean": [0.5, -0.2]}, "observation.state": {"sha256": "s2", "mean": [1.0]}}
     old, new = tmp_path / "old", tmp_path / "new"
     old.mkdir(), new.mkdir()
     (old / "trajfm_s0.json").write_text(json.dumps(cell("trajfm", "aaaa")))  # predates column fingerprints
@@ -658,9 +658,10 @@ def test_a_recordings_column_file_stands_for_its_cells_without_columns(tmp_path)
     fp = {"demos_rgbd": "aaaa", "demos_pointclouds": "aaaa"[::-1], "fingerprint_of": "table content", "demos_rgbd_columns": a}
     (old / "demos_columns.json").write_text(json.dumps({"what": "aaaa recorded again", "data_fingerprint": fp}))
     [group] = report.run(cfg)["demo_recordings"]
-    assert group["differing_columns"] == {"action": pytest.approx(0.05)}
+    assert group["differing_columns"] == {"action": pytest.approx(0.05), "observation.state": 0.0}
     assert "columns_compared_between" not in group
-    assert "columns that differ: action (means up to 0.05 apart)" in (new / "report.md").read_text()
+    assert ("columns that differ: action (means up to 0.05 apart), observation.state (means equal to the 6 digits "
+            "recorded)") in (new / "report.md").read_text()
     # a column file for a recording no cell trained on changes nothing
     (new / "demos_columns.json").write_text(json.dumps({"data_fingerprint": {**fp, "demos_rgbd": "cccc"}}))
     assert report.run(cfg)["demo_recordings"] == [group]

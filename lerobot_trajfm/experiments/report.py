@@ -320,7 +320,8 @@ def format_recordings_markdown(summary: dict) -> str:
                          f"{len(r['cells'])} cells ({', '.join(r['cells'])})")  # fmt: skip
         differing = group.get("differing_columns")
         if differing is not None:
-            listed = ", ".join(name if gap is None else f"{name} (means up to {gap:.2g} apart)"
+            listed = ", ".join(name if gap is None else f"{name} (means up to {gap:.2g} apart)" if gap
+                               else f"{name} (means equal to the 6 digits recorded)"
                                for name, gap in differing.items())  # fmt: skip
             between = group.get("columns_compared_between")
             scope = "" if not between else (f" (between the {len(between)} recordings with column fingerprints, rgbd "
