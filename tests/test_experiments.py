@@ -894,16 +894,21 @@ def test_growing_a_cell_adds_only_the_missing_episodes(tmp_path, monkeypatch):
     whose checkpoint is gone, or a grow that fails, leaves the JSON as it was."""
     runs = []
     _fake_lerobot(monkeypatch, runs)
+    from lerobot_trajfm.scripts import benchmark
+
+    monkeypatch.setattr(benchmark, "_cpu_id", lambda: "family 6 model 85 stepping 7 flags 00000000")
     results, work = tmp_path / "results", tmp_path / "work"
     name = "drawer-open-v3__trajfm__seed0"
     cfg = harness.ExperimentConfig(grid="smoke", results_dir=results, work_dir=work, cells=[name])
     assert harness.run(cfg) == {name: "ran"}
     first = json.loads((results / f"{name}.json").read_text())
     assert [e["seed"] for e in first["episodes"]] == [100000, 100001] and len(runs) == 2
+    assert first["machine"]["cpu_id"] == "family 6 model 85 stepping 7 flags 00000000"
     with pytest.raises(ValueError, match=r"eval_episodes: recorded 2, asked 5.*--grow_eval=true"):
         harness.run(replace(cfg, eval_episodes=5))  # without the flag: another budget
     grow = replace(cfg, eval_episodes=5, grow_eval=True)
-    assert harness.run(replace(grow, dry_run=True)) == {name: "to grow (2 of 5 episodes)"} and len(runs) == 2
+    assert harness.run(replace(grow, dry_run=True)) == {name: "to grow (2 of 5 episodes; from its checkpoint here)"}
+    assert len(runs) == 2
     assert harness.run(grow) == {name: "grew"}
     assert len(runs) == 3 and Path(runs[-1][0]).name == "lerobot-eval"  # one evaluation, no training
     assert "--seed=100002" in runs[-1] and "--eval.n_episodes=3" in runs[-1]
@@ -934,12 +939,45 @@ def test_growing_a_cell_adds_only_the_missing_episodes(tmp_path, monkeypatch):
     saved = (results / f"{name}.json").read_text()
     with pytest.raises(ValueError, match="from another training.*--eval_checkpoints"):
         harness.run(replace(grow, eval_episodes=8, eval_checkpoints=[2]))
+    (said,) = harness.run(replace(grow, eval_episodes=8, eval_checkpoints=[2], dry_run=True)).values()
+    assert said.startswith("to grow (6 of 8 episodes; refused: ") and "from another training" in said
     # its checkpoint gone (another machine, or outputs removed): refused, the JSON untouched
     for path in (work / "train").rglob("trajfm_train_done.json"):
         path.unlink()
     with pytest.raises(FileNotFoundError, match=rf"{name}: cannot add episodes.*another --results_dir"):
         harness.run(replace(grow, eval_episodes=8))
     assert (results / f"{name}.json").read_text() == saved and len(runs) == 4
+    # the dry run says so, and whether a retraining here is expected to reproduce it (same CPU model)
+    (said,) = harness.run(replace(grow, eval_episodes=8, dry_run=True)).values()
+    assert said.startswith("to grow (6 of 8 episodes; its checkpoint is not here: pass --grow_retrain=true")
+    assert said.endswith("it trained on this CPU model (family 6 model 85 stepping 7 flags 00000000): a retraining "
+                         "here is expected to reproduce it)")  # fmt: skip
+    monkeypatch.setattr(benchmark, "_cpu_id", lambda: "family 25 model 1 stepping 1 flags 11111111")
+    (said,) = harness.run(replace(grow, eval_episodes=8, dry_run=True)).values()
+    assert said.endswith("this machine is family 25 model 1 stepping 1 flags 11111111: retrainings on another CPU "
+                         "model have not reproduced a cell so far)")  # fmt: skip
+    assert len(runs) == 4
+
+
+def test_the_dry_run_says_whether_a_retraining_here_can_reproduce_a_cell():
+    """Training reproduces on one CPU model, not across models: a cell trained (or retrained and
+    checked) on this machine's model is expected to reproduce; one of another model is not; one that
+    predates recorded CPU models names its processor and leaves it to the checks."""
+    here, other = "family 23 model 1 stepping 2 flags 45436f8d", "family 26 model 2 stepping 0 flags 0f1e2d3c"
+    cell = {"machine": {"processor": "AMD EPYC", "cpu_id": here}}
+    assert harness.retraining_outlook(cell, here) == (
+        f"it trained on this CPU model ({here}): a retraining here is expected to reproduce it")
+    assert harness.retraining_outlook(cell, other) == (
+        f"it trained on {here}, this machine is {other}: retrainings on another CPU model have not reproduced a cell so far")
+    assert "this machine is of unknown CPU model" in harness.retraining_outlook(cell, None)
+    old = {"machine": {"processor": "AMD EPYC"}}
+    assert harness.retraining_outlook(old, here) == (
+        "it trained on 'AMD EPYC' before CPU models were recorded: only a retraining's checks can tell")
+    # a retraining that passed the checks on this model counts as one more model that gives the weights
+    retrained = {**old, "retrainings": [{"machine": {"cpu_id": here}, "checks": ["loss curve: 20 logged lines equal"]}]}
+    assert harness.retraining_outlook(retrained, here).startswith(f"it trained on this CPU model ({here})")
+    both = {**cell, "retrainings": [{"machine": {"cpu_id": other}}]}
+    assert f"it trained on {here} and {other}, this machine is" in harness.retraining_outlook(both, "family 25")
 
 
 def test_ablation_cells_grow_with_their_own_episode_flag(tmp_path, monkeypatch, caplog):
@@ -963,7 +1001,7 @@ def test_ablation_cells_grow_with_their_own_episode_flag(tmp_path, monkeypatch, 
         harness.run(replace(cfg, ablation_eval_episodes=5))
     assert (results / f"{name}.json").read_text() == saved
     grow = replace(cfg, ablation_eval_episodes=5, grow_eval=True)
-    assert harness.run(replace(grow, dry_run=True)) == {name: "to grow (2 of 5 episodes)"}
+    assert harness.run(replace(grow, dry_run=True)) == {name: "to grow (2 of 5 episodes; from its checkpoint here)"}
     assert harness.run(grow) == {name: "grew"}
     assert len(runs) == 3 and Path(runs[-1][0]).name == "lerobot-eval" and "--seed=100002" in runs[-1]
     grown = json.loads((results / f"{name}.json").read_text())
@@ -1029,11 +1067,22 @@ def test_growing_a_cell_whose_checkpoint_is_gone_retrains_it_and_proves_it_is_th
         harness.run(replace(cfg, grow_retrain=True))
     retrain = replace(grow, grow_retrain=True)
     saved = path.read_text()
+    n = len(runs)
+    (said,) = harness.run(replace(retrain, dry_run=True)).values()
+    assert said.startswith("to grow (2 of 5 episodes; retrained first, and checked, after its demos are recorded here; "
+                           "it trained on this CPU model")  # fmt: skip
+    spec = harness.GRIDS["smoke"]
+    (harness.data_dir(spec, "drawer-open-v3", work) / harness._clouds_name(spec)).mkdir(parents=True)
+    (said,) = harness.run(replace(retrain, dry_run=True)).values()
+    assert said.startswith("to grow (2 of 5 episodes; retrained first, and checked; it trained on this CPU model")
+    assert len(runs) == n
     # other weights, other loss curve: refused, nothing added; the new training is kept for a rerun elsewhere
     fake["weights"] = b"w1"
     with pytest.raises(RuntimeError, match=rf"{name}: retrained, but its weights' sha256 .* the cell is left as it was"):
         harness.run(retrain)
     assert path.read_text() == saved and (work / "train").is_dir()
+    (said,) = harness.run(replace(retrain, dry_run=True)).values()
+    assert said.startswith("to grow (2 of 5 episodes; from the retraining kept here, checked again first; ")
     # the kept retraining is never used unchecked, with or without the flag
     with pytest.raises(RuntimeError, match="weights' sha256"):
         harness.run(grow)

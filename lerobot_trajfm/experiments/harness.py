@@ -838,6 +838,79 @@ def retrain_for_growth(
     return checkpoint, record
 
 
+def _grow_source(
+    spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, retrain: bool
+) -> tuple[Path, bool]:
+    """What :func:`grow_cell` checks before it runs anything (and ``--dry_run`` with it): the checkpoint
+    of the training the cell recorded, and whether it must first be retrained and proved the cell's
+    own (its checkpoint is not here, or is a retraining's). Raises what a grow refuses."""
+    name = cell.name
+    seeds = [e.get("seed") for e in recorded.get("episodes") or []]
+    if seeds != list(range(spec.eval_seed, spec.eval_seed + len(seeds))):
+        raise ValueError(
+            f"{name}: its episodes' seeds are not {spec.eval_seed}, {spec.eval_seed + 1}, ...; cannot add to them"
+        )
+    clouds = data_dir(spec, cell.task, work) / _clouds_name(spec)
+    out, train_cmd = train_command(spec, cell, clouds, work, device)
+    recorded_train = (recorded.get("commands") or {}).get("train") or []
+    if recorded_train[1:] != train_cmd[1:]:  # the binary's path may differ between checkouts
+        wanted = next((a for a in recorded_train if a.startswith("--output_dir=")), "none recorded")
+        raise ValueError(
+            f"{name}: it was evaluated from another training ({wanted}) than this command names "
+            f"(--output_dir={out}); pass the flags it ran with (e.g. --eval_checkpoints, --steps, --work_dir)"
+        )
+    checkpoint = cell_checkpoint(spec, cell, out)
+    marker = _read_train_done(out / "trajfm_train_done.json") if checkpoint.exists() else None
+    if marker is None and not retrain:
+        raise FileNotFoundError(
+            f"{name}: cannot add episodes, its training's checkpoint {checkpoint} is not on this machine (or its "
+            "training never finished here); --grow_retrain=true trains it again and adds episodes only if it "
+            "reproduces the cell, or rerun the cell into another --results_dir"
+        )
+    needs_retraining = marker is None or bool(marker.get("retrained_for_growth"))
+    if needs_retraining and cell.checkpoint is not None:
+        raise ValueError(f"{name}: an intermediate checkpoint's cell is not retrained; grow its training's last-checkpoint cell")
+    return checkpoint, needs_retraining
+
+
+def retraining_outlook(recorded: dict, cpu_id: str | None) -> str:
+    """Whether a retraining on a machine with ``cpu_id`` (``machine.cpu_id``) can be expected to give a
+    cell's weights, for ``--dry_run``: training reproduced on one CPU model and not across models (see
+    :func:`retrain_for_growth`). The CPU models known to give them are the cell's machine's and those of
+    its retrainings, each of which passed the checks."""
+    machines = [recorded.get("machine") or {}, *((r or {}).get("machine") or {} for r in recorded.get("retrainings") or [])]
+    known = sorted({m["cpu_id"] for m in machines if m.get("cpu_id")})
+    if cpu_id is not None and cpu_id in known:
+        return f"it trained on this CPU model ({cpu_id}): a retraining here is expected to reproduce it"
+    if known:
+        return (f"it trained on {' and '.join(known)}, this machine is {cpu_id or 'of unknown CPU model'}: "
+                "retrainings on another CPU model have not reproduced a cell so far")  # fmt: skip
+    processor = (recorded.get("machine") or {}).get("processor") or "an unrecorded CPU"
+    return f"it trained on {processor!r} before CPU models were recorded: only a retraining's checks can tell"
+
+
+def grow_outlook(spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, retrain: bool) -> str:
+    """How ``--grow_eval=true`` would add episodes to a cell on this machine, said by ``--dry_run``
+    without running anything: from the checkpoint here, by retraining it first (and whether that can
+    be expected to reproduce the cell), or refused, and why."""
+    from ..scripts.benchmark import _cpu_id
+
+    try:
+        checkpoint, needs_retraining = _grow_source(spec, cell, recorded, work, device, retrain)
+    except FileNotFoundError:
+        return f"its checkpoint is not here: pass --grow_retrain=true to retrain it; {retraining_outlook(recorded, _cpu_id())}"
+    except ValueError as refused:
+        return f"refused: {str(refused).removeprefix(cell.name + ': ')}"
+    if not needs_retraining:
+        return "from its checkpoint here"
+    if checkpoint.exists():
+        how = "from the retraining kept here, checked again first"
+    else:
+        demos = data_dir(spec, cell.task, work) / _clouds_name(spec)
+        how = "retrained first, and checked" + ("" if demos.is_dir() else ", after its demos are recorded here")
+    return f"{how}; {retraining_outlook(recorded, _cpu_id())}"
+
+
 def grow_cell(
     spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: Path, device: str,
     runtime: EvalRuntime = EvalRuntime(), retrain: bool = False,
@@ -860,32 +933,9 @@ def grow_cell(
 
     name = cell.name
     have = recorded.get("episodes") or []
-    seeds = [e.get("seed") for e in have]
-    if seeds != list(range(spec.eval_seed, spec.eval_seed + len(seeds))):
-        raise ValueError(
-            f"{name}: its episodes' seeds are not {spec.eval_seed}, {spec.eval_seed + 1}, ...; cannot add to them"
-        )
-    clouds = data_dir(spec, cell.task, work) / _clouds_name(spec)
-    out, train_cmd = train_command(spec, cell, clouds, work, device)
-    recorded_train = (recorded.get("commands") or {}).get("train") or []
-    if recorded_train[1:] != train_cmd[1:]:  # the binary's path may differ between checkouts
-        wanted = next((a for a in recorded_train if a.startswith("--output_dir=")), "none recorded")
-        raise ValueError(
-            f"{name}: it was evaluated from another training ({wanted}) than this command names "
-            f"(--output_dir={out}); pass the flags it ran with (e.g. --eval_checkpoints, --steps, --work_dir)"
-        )
-    checkpoint = cell_checkpoint(spec, cell, out)
-    marker = _read_train_done(out / "trajfm_train_done.json") if checkpoint.exists() else None
+    checkpoint, needs_retraining = _grow_source(spec, cell, recorded, work, device, retrain)
     retraining = None
-    if marker is None and not retrain:
-        raise FileNotFoundError(
-            f"{name}: cannot add episodes, its training's checkpoint {checkpoint} is not on this machine (or its "
-            "training never finished here); --grow_retrain=true trains it again and adds episodes only if it "
-            "reproduces the cell, or rerun the cell into another --results_dir"
-        )
-    if marker is None or marker.get("retrained_for_growth"):  # not the training that made the cell: check it
-        if cell.checkpoint is not None:
-            raise ValueError(f"{name}: an intermediate checkpoint's cell is not retrained; grow its training's last-checkpoint cell")
+    if needs_retraining:  # not the training that made the cell: check it
         checkpoint, retraining = retrain_for_growth(spec, cell, recorded, work, device, runtime)
         digest = retraining["checkpoint_sha256"]
     else:
@@ -968,7 +1018,8 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
         have = None if recorded is None else len(recorded.get("episodes") or [])
         if recorded is not None and cfg.grow_eval and have < cell.eval_episodes:
             if cfg.dry_run:
-                status[cell.name] = f"to grow ({have} of {cell.eval_episodes} episodes)"
+                outlook = grow_outlook(spec, cell, recorded, work, cfg.device, cfg.grow_retrain)
+                status[cell.name] = f"to grow ({have} of {cell.eval_episodes} episodes; {outlook})"
                 continue
             logger.info("[%d/%d] %s: %d episodes, adding %d ...", i, len(cells), cell.name, have,
                         cell.eval_episodes - have)  # fmt: skip
