@@ -231,7 +231,7 @@ class ExperimentConfig:
     # MetaWorld) instead of a 256 x 256 render per step: the same results, less evaluation time
     # (EvalRuntime, docs/results.md); false: LeRobot's 256 x 256 videos, as cells before 2026-12-18.
     eval_video_from_observation: bool = True
-    dry_run: bool = False  # list the cells and whether they are finished, run nothing
+    dry_run: bool = False  # list the cells, whether finished (with --grow_eval: how each would grow here); run nothing
     # Finished cells with fewer evaluation episodes than --eval_episodes get the missing ones (the
     # next seeds) from their kept checkpoint, appended to their JSON (grow_cell); without it such a
     # results dir is refused as another budget.
