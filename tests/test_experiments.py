@@ -959,6 +959,28 @@ def test_growing_a_cell_adds_only_the_missing_episodes(tmp_path, monkeypatch):
     assert len(runs) == 4
 
 
+def test_a_grow_finds_the_recorded_training_dir_given_relative_or_absolute(tmp_path, monkeypatch):
+    """A cell recorded with the harness's relative default (``outputs/experiments/...``) grows from
+    the same directory given as an absolute ``--work_dir`` (and the other way round); another
+    directory is still another training."""
+    runs = []
+    _fake_lerobot(monkeypatch, runs)
+    monkeypatch.chdir(tmp_path)
+    name = "drawer-open-v3__trajfm__seed0"
+    cfg = harness.ExperimentConfig(grid="smoke", results_dir=tmp_path / "results", work_dir=Path("work"), cells=[name])
+    assert harness.run(cfg) == {name: "ran"}
+    recorded = json.loads((tmp_path / "results" / f"{name}.json").read_text())
+    assert any(a.startswith("--output_dir=work/") for a in recorded["commands"]["train"])
+    grow = replace(cfg, eval_episodes=3, grow_eval=True, work_dir=tmp_path / "work")
+    assert harness.run(replace(grow, dry_run=True)) == {name: "to grow (2 of 3 episodes; from its checkpoint here)"}
+    assert harness.run(grow) == {name: "grew"} and len(runs) == 3  # no retraining
+    back = replace(grow, eval_episodes=4, work_dir=Path("work"))
+    assert harness.run(back) == {name: "grew"} and len(runs) == 4
+    with pytest.raises(ValueError, match="from another training"):
+        harness.run(replace(grow, eval_episodes=5, work_dir=tmp_path / "elsewhere"))
+    assert len(runs) == 4
+
+
 def test_the_dry_run_says_whether_a_retraining_here_can_reproduce_a_cell():
     """Training reproduces on one CPU model, not across models: a cell trained (or retrained and
     checked) on this machine's model is expected to reproduce; one of another model is not; one that

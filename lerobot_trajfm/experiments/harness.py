@@ -838,6 +838,20 @@ def retrain_for_growth(
     return checkpoint, record
 
 
+_DIR_FLAGS = ("--output_dir=", "--dataset.root=")
+
+
+def _same_dirs(args: list[str]) -> list[str]:
+    """``args`` with the directories of :data:`_DIR_FLAGS` resolved against the current directory,
+    so that a training recorded as ``--output_dir=outputs/...`` is the one ``--work_dir=/abs/outputs/...``
+    names from the same place."""
+    out = []
+    for arg in args:
+        flag = next((f for f in _DIR_FLAGS if arg.startswith(f)), None)
+        out.append(arg if flag is None else flag + str(Path(arg[len(flag):]).resolve()))
+    return out
+
+
 def _grow_source(
     spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, retrain: bool
 ) -> tuple[Path, bool]:
@@ -853,7 +867,8 @@ def _grow_source(
     clouds = data_dir(spec, cell.task, work) / _clouds_name(spec)
     out, train_cmd = train_command(spec, cell, clouds, work, device)
     recorded_train = (recorded.get("commands") or {}).get("train") or []
-    if recorded_train[1:] != train_cmd[1:]:  # the binary's path may differ between checkouts
+    # the binary's path may differ between checkouts; a directory is the same given relative or absolute
+    if _same_dirs(recorded_train[1:]) != _same_dirs(train_cmd[1:]):
         wanted = next((a for a in recorded_train if a.startswith("--output_dir=")), "none recorded")
         raise ValueError(
             f"{name}: it was evaluated from another training ({wanted}) than this command names "
