@@ -297,3 +297,29 @@ def test_rows_map_queries_to_their_observation():
     )
     assert float(loss["ms"]) == 0.0 and float(loss["rect"]) == 0.0
     assert seen[0].tolist() == [0, 1] * 3 + [0, 1, 2, 3]
+
+
+def test_select_rows_is_indexing_with_a_deterministic_backward():
+    # 32 samples x 192 features picked 11 times: 67584 elements, above the size from which torch's
+    # CPU backward of source[row] adds with parallel atomics (nondeterministic with > 1 thread)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        g = torch.Generator().manual_seed(0)
+        source = torch.randn(32, 192, generator=g).requires_grad_(True)
+        row = torch.arange(32).repeat(11)
+        upstream = torch.randn(len(row), 192, generator=g)
+
+        def gradient():
+            source.grad = None
+            out = obj.select_rows(source, row)
+            (out * upstream).sum().backward()
+            return out.detach(), source.grad.clone()
+
+        out, first = gradient()
+        assert torch.equal(out, source.detach()[row])  # the forward is plain indexing, bit for bit
+        torch.testing.assert_close(first, upstream.view(11, 32, 192).sum(0))  # each sample sums its picks
+        for _ in range(20):
+            assert torch.equal(gradient()[1], first)
+    finally:
+        torch.set_num_threads(threads)

@@ -144,6 +144,30 @@ def test_sample_weighting_through_lerobots_update_policy():
     assert output["sample_weight_mean_weight"] == 0.25
 
 
+def test_a_repeated_trajfm_step_gives_the_same_gradient_bit_for_bit_on_two_threads():
+    # 32 samples: 11 x 32 query rows of a 384-dim condition, above the size from which torch's CPU
+    # backward of advanced indexing adds with parallel atomics; with it, each repeat of this step
+    # gave other gradients and a seeded trajfm training drifted from its own rerun within 360 steps
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        config = tiny_config()
+        policy = TrajFMPolicy(config)
+        batch = policy._prepare_inputs(random_batch(config, batch=32), training=True)
+
+        def gradient():
+            policy.zero_grad()
+            loss, _ = policy.model.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+            loss.backward()
+            return [p.grad.clone() for p in policy.parameters() if p.grad is not None]
+
+        first = gradient()
+        for _ in range(10):
+            assert all(torch.equal(a, b) for a, b in zip(gradient(), first, strict=True))
+    finally:
+        torch.set_num_threads(threads)
+
+
 # ----------------------------------------------------------------------------------------------
 # 2-3. Resume and reproducible lerobot-train runs
 # ----------------------------------------------------------------------------------------------

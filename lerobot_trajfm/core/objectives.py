@@ -45,6 +45,24 @@ Objective = Generator[Query, Tensor, Tensor]
 VelocityFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 
 
+def select_rows(source: Tensor, row: Tensor) -> Tensor:
+    """``source[row]`` along dim 0 (e.g. each query row's observation condition), with a
+    deterministic backward pass on every device.
+
+    The gradient of a gather sums the query rows that picked the same sample. torch's backward of
+    advanced indexing (``source[row]``) does that on CPU with parallel atomic adds once the result
+    has 32768 elements or more and torch runs more than one thread, so two identical training steps
+    differ in the last bits and a seeded training drifts apart from its own rerun (trajfm's ~12B
+    query rows of a 32-sample batch cross that size, Consistency FM's 2B do not). ``index_select``'s
+    backward adds serially on CPU (the same bits as advanced indexing's serial path) but with
+    atomics on CUDA, where advanced indexing sorts first: each device gets its deterministic one
+    (see ``torch.use_deterministic_algorithms``).
+    """
+    if source.device.type == "cpu":
+        return source.index_select(0, row)
+    return source[row]
+
+
 # --------------------------------------------------------------------------------------
 # Path (eq. 1) and helpers
 # --------------------------------------------------------------------------------------

@@ -173,7 +173,7 @@ class TrajFMModel(nn.Module):
         """v_theta for the flattened queries of all objectives; ``row`` picks each one's condition."""
 
         def velocity_fn(x: Tensor, t: Tensor, row: Tensor) -> Tensor:
-            return self.velocity(x, t, cond[row])
+            return self.velocity(x, t, obj.select_rows(cond, row))
 
         return velocity_fn
 
