@@ -981,6 +981,45 @@ def test_a_grow_finds_the_recorded_training_dir_given_relative_or_absolute(tmp_p
     assert len(runs) == 4
 
 
+def test_a_trajfm_cell_trained_before_its_training_reproduced_itself_is_not_retrained(tmp_path, monkeypatch):
+    """Before TRAJFM_REPRODUCIBLE_SINCE a trajfm-objective training differed from its own rerun on
+    one CPU, so such a cell is refused before anything runs (dry run and grow alike); cells of the
+    other objectives, and trajfm cells from that commit on, go to the checks."""
+    import subprocess
+
+    since = harness.TRAJFM_REPRODUCIBLE_SINCE
+    parent = subprocess.run(["git", "rev-parse", f"{since}^"], cwd=Path(harness.__file__).resolve().parents[2],
+                            capture_output=True, text=True)  # fmt: skip
+    if parent.returncode != 0:
+        pytest.skip("needs this project's git history")
+    before, after = {"git_commit": parent.stdout.strip()}, {"git_commit": f"{since}-dirty"}
+    for method in ("trajfm", "merged_cloud", "no_vel", "trajfm_flowpolicy_cfm", "euler_same_nfe", "trajfm@rk4_1"):
+        assert f"before {since[:7]}" in harness.retraining_refusal(method, before), method
+        assert harness.retraining_refusal(method, after) is None
+    for method in ("consistency_fm", "flowpolicy", "flowpolicy_code", "ddpm", "ddpm@ddim_4"):
+        assert harness.retraining_refusal(method, before) is None, method
+    assert harness.retraining_refusal("trajfm", {"git_commit": "0" * 40}) is None  # unknown here: the checks decide
+    assert harness.retraining_refusal("trajfm", {}) is None
+
+    runs = []
+    _fake_lerobot(monkeypatch, runs)
+    names = ["drawer-open-v3__trajfm__seed0", "drawer-open-v3__consistency_fm__seed0"]
+    cfg = harness.ExperimentConfig(grid="smoke", results_dir=tmp_path / "results", work_dir=tmp_path / "work", cells=names)
+    assert harness.run(cfg) == dict.fromkeys(names, "ran")
+    for name in names:  # as if recorded before the fix, their checkpoints gone with their VM
+        path = tmp_path / "results" / f"{name}.json"
+        path.write_text(json.dumps({**json.loads(path.read_text()), **before}))
+    shutil.rmtree(tmp_path / "work" / "train")
+    retrain = replace(cfg, eval_episodes=3, grow_eval=True, grow_retrain=True)
+    said = harness.run(replace(retrain, dry_run=True))
+    assert said[names[0]].startswith(f"to grow (2 of 3 episodes; refused: it trained at {before['git_commit'][:7]}, before")
+    assert said[names[1]].startswith("to grow (2 of 3 episodes; retrained first, and checked")
+    saved, n = (tmp_path / "results" / f"{names[0]}.json").read_text(), len(runs)
+    with pytest.raises(ValueError, match="did not reproduce itself on CPU"):
+        harness.run(replace(retrain, cells=names[:1]))
+    assert len(runs) == n and (tmp_path / "results" / f"{names[0]}.json").read_text() == saved
+
+
 def test_the_dry_run_says_whether_a_retraining_here_can_reproduce_a_cell():
     """Training reproduces on one CPU model, not across models: a cell trained (or retrained and
     checked) on this machine's model is expected to reproduce; one of another model is not; one that

@@ -773,10 +773,12 @@ def retrain_for_growth(
        together) evaluated again gives the same episodes, reward for reward, to the last digit.
 
     Training is deterministic on one CPU model with the same packages (seen: the assembly ddpm cell
-    rerun on another Intel VM, the smoke grid retrained here), not across models (two AMD EPYC VMs of
-    other CPU models: the same logged losses, grad norms apart from step 480 of 2400; cells record
-    ``machine.cpu_id`` from 2026-12-20); where it is not, the checks say so instead of mixing two
-    policies' episodes in one cell."""
+    rerun on another Intel VM, the smoke grid retrained here, drawer-open flowpolicy seed 1 retrained
+    on a VM of its CPU model), not across models (two AMD EPYC VMs of other CPU models: the same
+    logged losses, grad norms apart from step 480 of 2400; cells record ``machine.cpu_id`` from
+    2026-12-20); trajfm-objective trainings only from :data:`TRAJFM_REPRODUCIBLE_SINCE` on (earlier
+    cells of theirs are refused before anything runs). Where it is not, the checks say so instead of
+    mixing two policies' episodes in one cell."""
     name = cell.name
     clouds, data_times = prepare_data(spec, cell.task, work)
     fingerprint = recorded.get("data_fingerprint") or {}
@@ -852,6 +854,40 @@ def _same_dirs(args: list[str]) -> list[str]:
     return out
 
 
+# The first commit whose trajfm training reproduces itself on CPU (objectives.select_rows). Before it,
+# the backward of the per-query condition gather added with parallel atomics, so a trajfm-objective
+# training (trajfm, its ablations, trajfm_flowpolicy_cfm) differed from its own rerun on one VM within
+# a few hundred steps: no retraining can be such a cell.
+TRAJFM_REPRODUCIBLE_SINCE = "ca0e6cbfd9ea5c8faa4a95663dd7505baf87073a"
+
+
+def _lacks_commit(commit: str | None, since: str) -> bool | None:
+    """Whether the history of ``commit`` (a cell's ``git_commit``, "-dirty" allowed) lacks ``since``;
+    None where this checkout's git cannot tell (no git, an unknown commit)."""
+    if not commit:
+        return None
+    root = Path(__file__).resolve().parents[2]
+    try:
+        out = subprocess.run(["git", "merge-base", "--is-ancestor", since, commit.removesuffix("-dirty")],
+                             cwd=root, capture_output=True)  # fmt: skip
+    except OSError:
+        return None
+    return {0: False, 1: True}.get(out.returncode)
+
+
+def retraining_refusal(method: str, recorded: dict) -> str | None:
+    """Why no retraining can reproduce a cell of ``method`` whatever the machine, or None: a
+    trajfm-objective cell recorded at a commit without :data:`TRAJFM_REPRODUCIBLE_SINCE`."""
+    if any(flag in method_flags(method)[0] for flag in ("--policy.objective=consistency_fm", "--policy.objective=ddpm")):
+        return None
+    commit = recorded.get("git_commit")
+    if not _lacks_commit(commit, TRAJFM_REPRODUCIBLE_SINCE):
+        return None
+    return (f"it trained at {commit[:7]}, before {TRAJFM_REPRODUCIBLE_SINCE[:7]}, when a trajfm training did not "
+            "reproduce itself on CPU (the condition gather's backward added with parallel atomics): a retraining "
+            "would be another policy; rerun the cell into another --results_dir")  # fmt: skip
+
+
 def _grow_source(
     spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, retrain: bool
 ) -> tuple[Path, bool]:
@@ -885,6 +921,8 @@ def _grow_source(
     needs_retraining = marker is None or bool(marker.get("retrained_for_growth"))
     if needs_retraining and cell.checkpoint is not None:
         raise ValueError(f"{name}: an intermediate checkpoint's cell is not retrained; grow its training's last-checkpoint cell")
+    if needs_retraining and retrain and (refusal := retraining_refusal(cell.method, recorded)):
+        raise ValueError(f"{name}: {refusal}")
     return checkpoint, needs_retraining
 
 
