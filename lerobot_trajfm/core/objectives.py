@@ -52,8 +52,9 @@ def select_rows(source: Tensor, row: Tensor) -> Tensor:
     The gradient of a gather sums the query rows that picked the same sample. torch's backward of
     advanced indexing (``source[row]``) does that on CPU with parallel atomic adds once the result
     has 32768 elements or more and torch runs more than one thread, so two identical training steps
-    differ in the last bits and a seeded training drifts apart from its own rerun (trajfm's ~12B
-    query rows of a 32-sample batch cross that size, Consistency FM's 2B do not). ``index_select``'s
+    differ in the last bits and a seeded training drifts apart from its own rerun (with a 32-sample
+    batch and a 384-wide condition, trajfm's first round of queries, 4B rows at aux_batch_fraction
+    0.25 and 11B at 1, crosses that size; Consistency FM's B or 2B rows do not). ``index_select``'s
     backward adds serially on CPU (the same bits as advanced indexing's serial path) but with
     atomics on CUDA, where advanced indexing sorts first: each device gets its deterministic one
     (see ``torch.use_deterministic_algorithms``).

@@ -878,7 +878,8 @@ def _lacks_commit(commit: str | None, since: str) -> bool | None:
 def retraining_refusal(method: str, recorded: dict) -> str | None:
     """Why no retraining can reproduce a cell of ``method`` whatever the machine, or None: a
     trajfm-objective cell recorded at a commit without :data:`TRAJFM_REPRODUCIBLE_SINCE`."""
-    if any(flag in method_flags(method)[0] for flag in ("--policy.objective=consistency_fm", "--policy.objective=ddpm")):
+    train_flags = method_flags(method)[0]
+    if "--policy.objective=consistency_fm" in train_flags or "--policy.objective=ddpm" in train_flags:
         return None
     commit = recorded.get("git_commit")
     if not _lacks_commit(commit, TRAJFM_REPRODUCIBLE_SINCE):
