@@ -1018,6 +1018,87 @@ def test_a_trajfm_cell_trained_before_its_training_reproduced_itself_is_not_retr
     with pytest.raises(ValueError, match="did not reproduce itself on CPU"):
         harness.run(replace(retrain, cells=names[:1]))
     assert len(runs) == n and (tmp_path / "results" / f"{names[0]}.json").read_text() == saved
+    # --grow_supersede=true: the refused one is trained anew, the other still retrained and checked
+    said = harness.run(replace(retrain, grow_supersede=True, dry_run=True))
+    assert said[names[0]].startswith("to supersede (2 of 3 episodes; no retraining can reproduce it: it trained at")
+    assert said[names[1]].startswith("to grow (2 of 3 episodes; retrained first, and checked")
+    assert harness.run(replace(retrain, grow_supersede=True, cells=names[:1])) == {names[0]: "superseded"}
+    new = json.loads((tmp_path / "results" / f"{names[0]}.json").read_text())
+    assert len(new["episodes"]) == 3 and new["supersedes"]["git_commit"] == before["git_commit"]
+    assert "did not reproduce itself" in new["supersedes"]["why"]
+
+
+def test_a_cell_that_cannot_grow_here_is_superseded_by_a_new_training_and_its_old_file_kept(tmp_path, monkeypatch):
+    """--grow_supersede=true: a 2-episode cell asked for 3 whose training is gone (and not retrained)
+    is trained anew and evaluated on all 3 episodes; its old file is kept byte for byte under
+    superseded/ (copied before anything runs, once), the new cell names it, and the report lists
+    both. A cell of the same training (an inference variant) then finds another training kept here:
+    it is not grown from it, only superseded by it. Without the flag nothing changes."""
+    runs = []
+    _fake_lerobot(monkeypatch, runs)
+    fake, trainings = harness._run, []
+
+    def run_with_losses(cmd, log, watch=None):  # each training logs its own loss: two trainings differ
+        seconds = fake(cmd, log, watch)
+        if Path(cmd[0]).name == "lerobot-train":
+            trainings.append(cmd)
+            log.write_text(f"INFO x step:1 smpl:8 loss:{0.5 + 0.1 * len(trainings)}\n")
+        elif "--seed=100000" in cmd and fail_eval:
+            raise RuntimeError("interrupted")
+        return seconds
+
+    fail_eval = False
+    monkeypatch.setattr(harness, "_run", run_with_losses)
+    results, work = tmp_path / "results", tmp_path / "work"
+    names = ["drawer-open-v3__trajfm__seed0", "drawer-open-v3__trajfm@rk4_1__seed0"]
+    cfg = harness.ExperimentConfig(grid="smoke", results_dir=results, work_dir=work, cells=names,
+                                   methods=["trajfm", "trajfm@rk4_1"])  # fmt: skip
+    assert harness.run(cfg) == dict.fromkeys(names, "ran") and len(trainings) == 1  # one shared training
+    old = {n: (results / f"{n}.json").read_bytes() for n in names}
+    shutil.rmtree(work / "train")  # its training gone with its machine
+    grow = replace(cfg, eval_episodes=3, grow_eval=True, cells=names[:1])
+    with pytest.raises(FileNotFoundError, match="--grow_supersede=true trains it anew"):
+        harness.run(grow)
+    supersede = replace(grow, grow_supersede=True)
+    with pytest.raises(ValueError, match="--grow_supersede=true .* pass it with --grow_eval=true"):
+        harness.run(replace(supersede, grow_eval=False))
+    (said,) = harness.run(replace(supersede, dry_run=True)).values()
+    assert said == ("to supersede (2 of 3 episodes; its training is not on this machine and --grow_retrain is off: "
+                    "trained anew and evaluated on all 3, the old cell kept under superseded/)")  # fmt: skip
+    assert not (results / "superseded").exists() and len(runs) == 3
+    # interrupted in its evaluation: the old cell stays whole, its copy is made once
+    fail_eval = True
+    with pytest.raises(RuntimeError, match="interrupted"):
+        harness.run(supersede)
+    assert (results / f"{names[0]}.json").read_bytes() == old[names[0]]
+    fail_eval = False
+    assert harness.run(supersede) == {names[0]: "superseded"}
+    (kept,) = (results / "superseded").iterdir()
+    assert kept.read_bytes() == old[names[0]] and kept.name.startswith(f"{names[0]}__")
+    new = json.loads((results / f"{names[0]}.json").read_text())
+    assert [e["seed"] for e in new["episodes"]] == [100000, 100001, 100002] and new["cell"]["eval_episodes"] == 3
+    assert new["supersedes"]["file"] == f"superseded/{kept.name}" and new["supersedes"]["episodes"] == 2
+    assert new["supersedes"]["successes"] == 1 and new["supersedes"]["seeds"] == [100000, 100001]
+    assert new["train_curve"][0]["loss"] != json.loads(old[names[0]])["train_curve"][0]["loss"]
+    assert harness.run(supersede) == {names[0]: "finished earlier"}
+    # the variant of that training: the training here is the new one, not the one it was evaluated from
+    variant = replace(supersede, cells=names[1:])
+    n_trainings = len(trainings)
+    with pytest.raises(FileNotFoundError, match="another one than the cell was evaluated from"):
+        harness.run(replace(variant, grow_supersede=False))
+    assert (results / f"{names[1]}.json").read_bytes() == old[names[1]]
+    (said,) = harness.run(replace(variant, dry_run=True)).values()
+    assert said.startswith("to supersede (2 of 3 episodes; the training kept here is another one")
+    assert harness.run(variant) == {names[1]: "superseded"} and len(trainings) == n_trainings  # evaluated, not trained
+    assert json.loads((results / f"{names[1]}.json").read_text())["train_curve"] == new["train_curve"]
+    assert len(list((results / "superseded").iterdir())) == 2
+    # the report counts only the new trainings and lists what they replaced
+    summary = report.run(report.ReportConfig(results_dir=results, plot=False))
+    assert {r["method"]: r["episodes"] for r in summary["rows"]} == {"trajfm": 3, "trajfm@rk4_1": 3}
+    assert [(r["cell"], r["now"], r["then"], r["shared_seeds"]) for r in summary["superseded"]] == [
+        (names[1], [2, 3], [1, 2], 2), (names[0], [2, 3], [1, 2], 2)]
+    text = (results / "report.md").read_text()
+    assert "## Superseded cells" in text and f"kept as `superseded/{kept.name}`" in text
 
 
 def test_the_dry_run_says_whether_a_retraining_here_can_reproduce_a_cell():

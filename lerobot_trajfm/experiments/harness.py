@@ -16,6 +16,8 @@ real ``lerobot-train`` + ``lerobot-eval``, written as one JSON per finished cell
     lerobot-trajfm-experiment --grid=fr3_long_horizon_cpu --steps=2400 --ablation_eval_episodes=50 --grow_eval=true
     # ... also cells whose checkpoints went with another machine: trained again, checked to be the same
     lerobot-trajfm-experiment --grid=metaworld_cpu --steps=2400 --eval_episodes=50 --grow_eval=true --grow_retrain=true
+    # ... and cells that cannot grow here trained anew (the old cell's file kept under superseded/)
+    lerobot-trajfm-experiment --grid=metaworld_cpu --steps=2400 --eval_episodes=50 --grow_eval=true --grow_supersede=true
 
 How it accumulates: a cell's result lands in ``<results_dir>/<cell>.json`` only when its
 training and evaluation both finished (written to a temporary file and renamed), so a grid can be
@@ -28,7 +30,8 @@ evaluation episodes is refused before anything runs (:func:`resume_conflicts`); 
 checkpoint instead (:func:`grow_cell`: the JSON is replaced only once the added episodes finished);
 ``--grow_retrain=true`` also grows cells whose checkpoint went with another machine, by training them
 again and adding episodes only if the new checkpoint is provably the cell's own
-(:func:`retrain_for_growth`).
+(:func:`retrain_for_growth`); ``--grow_supersede=true`` trains a cell that can do neither anew, on all
+the episodes, keeping the old cell's file under ``<results_dir>/superseded/`` (:func:`supersede_cell`).
 Demos and clouds are recorded once per task into ``<work_dir>/data``; cells whose training
 flags are identical (a method and its inference-only ablations, e.g. Euler at eval) share one
 training run. Checkpoints stay in ``work_dir`` (outside git); commit only ``results_dir``.
@@ -241,6 +244,12 @@ class ExperimentConfig:
     # checkpoint is the cell's own (retrain_for_growth: the same demos, loss curve and weights or
     # first evaluation batch); otherwise refused, the cell's JSON left as it was.
     grow_retrain: bool = False
+    # With --grow_eval: a cell whose own training cannot give the missing episodes here (its checkpoint
+    # is not on this machine and it is not retrained: --grow_retrain off, or its retraining refused
+    # before anything runs, as for trajfm cells before TRAJFM_REPRODUCIBLE_SINCE) is trained anew by
+    # its command and evaluated on all the episodes (supersede_cell); the old cell's file is kept, byte
+    # for byte, under <results_dir>/superseded/, and the new cell and the report name it.
+    grow_supersede: bool = False
 
 
 def check_spec(spec: GridSpec) -> None:
@@ -684,8 +693,11 @@ def data_fingerprint(data: Path, clouds: str = "demos_pointclouds") -> dict:
 
 
 def run_cell(
-    spec: GridSpec, cell: Cell, results: Path, work: Path, device: str, runtime: EvalRuntime = EvalRuntime()
+    spec: GridSpec, cell: Cell, results: Path, work: Path, device: str, runtime: EvalRuntime = EvalRuntime(),
+    extra: dict | None = None,
 ) -> dict:
+    """Train (or reuse the training of) ``cell``, evaluate it and write its JSON, with ``extra``
+    fields (e.g. :func:`supersede_cell`'s ``supersedes``) added to the record."""
     from ..scripts.benchmark import machine
 
     from ..scripts.main_job import kept_demo_seeds
@@ -724,6 +736,7 @@ def run_cell(
         "data_fingerprint": data_fingerprint(clouds.parent, clouds.name),
         "held_out": held_out_report(cell.task, demo_seeds, eval_seeds),
         **evaluation,
+        **(extra or {}),
     }
     results.mkdir(parents=True, exist_ok=True)
     write_json_atomic(results / f"{cell.name}.json", result, indent=2)  # only now does the cell look finished
@@ -861,6 +874,27 @@ def _same_dirs(args: list[str]) -> list[str]:
 TRAJFM_REPRODUCIBLE_SINCE = "ca0e6cbfd9ea5c8faa4a95663dd7505baf87073a"
 
 
+class RetrainingRefused(ValueError):
+    """A grow refused before anything runs because no retraining can reproduce the cell on any
+    machine (:func:`retraining_refusal`)."""
+
+
+class NotItsTraining(FileNotFoundError):
+    """The cell's own training is not on this machine: none is there, or (``other_here``) the finished
+    training in its directory is another one (its loss curve is not the one the cell recorded, e.g. a
+    training that superseded another cell of the same training, :func:`supersede_cell`)."""
+
+    def __init__(self, message: str, other_here: bool = False):
+        super().__init__(message)
+        self.other_here = other_here
+
+
+def _same_curve(now: list[dict], recorded: list[dict]) -> bool:
+    """Whether a training's logged curve is the one a cell recorded: as many lines, each value the
+    cell has equal (a newer harness may read more fields from the same lines)."""
+    return len(now) == len(recorded) and all(all(n.get(k) == v for k, v in r.items()) for n, r in zip(now, recorded))
+
+
 def _lacks_commit(commit: str | None, since: str) -> bool | None:
     """Whether the history of ``commit`` (a cell's ``git_commit``, "-dirty" allowed) lacks ``since``;
     None where this checkout's git cannot tell (no git, an unknown commit)."""
@@ -886,7 +920,8 @@ def retraining_refusal(method: str, recorded: dict) -> str | None:
         return None
     return (f"it trained at {commit[:7]}, before {TRAJFM_REPRODUCIBLE_SINCE[:7]}, when a trajfm training did not "
             "reproduce itself on CPU (the condition gather's backward added with parallel atomics): a retraining "
-            "would be another policy; rerun the cell into another --results_dir")  # fmt: skip
+            "would be another policy; --grow_supersede=true trains it anew here (the old cell kept under "
+            "superseded/), or rerun the cell into another --results_dir")  # fmt: skip
 
 
 def _grow_source(
@@ -913,18 +948,90 @@ def _grow_source(
         )
     checkpoint = cell_checkpoint(spec, cell, out)
     marker = _read_train_done(out / "trajfm_train_done.json") if checkpoint.exists() else None
+    recorded_curve = json.loads(json.dumps(recorded.get("train_curve") or []))
+    if marker is not None and recorded_curve and marker.get("curve") and not _same_curve(marker["curve"], recorded_curve):
+        raise NotItsTraining(
+            f"{name}: the training kept in {out} is another one than the cell was evaluated from (its loss curve "
+            "differs from the cell's); move it away to retrain the cell, --grow_supersede=true evaluates it as the "
+            "cell anew (the old cell kept under superseded/), or rerun the cell into another --results_dir",
+            other_here=True,
+        )
     if marker is None and not retrain:
-        raise FileNotFoundError(
+        raise NotItsTraining(
             f"{name}: cannot add episodes, its training's checkpoint {checkpoint} is not on this machine (or its "
             "training never finished here); --grow_retrain=true trains it again and adds episodes only if it "
-            "reproduces the cell, or rerun the cell into another --results_dir"
+            "reproduces the cell, --grow_supersede=true trains it anew (the old cell kept under superseded/), "
+            "or rerun the cell into another --results_dir"
         )
     needs_retraining = marker is None or bool(marker.get("retrained_for_growth"))
     if needs_retraining and cell.checkpoint is not None:
         raise ValueError(f"{name}: an intermediate checkpoint's cell is not retrained; grow its training's last-checkpoint cell")
     if needs_retraining and retrain and (refusal := retraining_refusal(cell.method, recorded)):
-        raise ValueError(f"{name}: {refusal}")
+        raise RetrainingRefused(f"{name}: {refusal}")
     return checkpoint, needs_retraining
+
+
+SUPERSEDED_DIR = "superseded"
+
+
+def supersede_reason(spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, retrain: bool) -> str | None:
+    """Why ``--grow_supersede=true`` trains ``cell`` anew instead of growing it, or None where it grows
+    (from its checkpoint here, or by the retraining ``--grow_retrain`` asks for). Only a cell whose own
+    training cannot give the episodes here is superseded: its training is not on this machine and is
+    not retrained (``retrain`` off, or its retraining refused before anything runs). What else a grow
+    refuses (another training directory, other seeds, an intermediate checkpoint's cell: supersede its
+    training's last-checkpoint cell, or rerun it into another results dir) is raised as it is."""
+    try:
+        _grow_source(spec, cell, recorded, work, device, retrain)
+    except NotItsTraining as missing:
+        if cell.checkpoint is not None:
+            raise ValueError(f"{cell.name}: an intermediate checkpoint's cell is not superseded; rerun it into "
+                             "another --results_dir") from missing  # fmt: skip
+        if not missing.other_here:
+            return "its training is not on this machine" + ("" if retrain else " and --grow_retrain is off")
+        kept = _read_train_done(train_command(spec, cell, Path(), work, device)[0] / "trajfm_train_done.json") or {}
+        if kept.get("retrained_for_growth"):
+            raise ValueError(f"{cell.name}: the training kept in its directory is a retraining for another cell's "
+                             "growth; move it away to supersede the cell") from missing  # fmt: skip
+        return "the training kept here is another one than the cell was evaluated from"
+    except RetrainingRefused as refused:
+        return f"no retraining can reproduce it: {str(refused).removeprefix(cell.name + ': ')}"
+    return None
+
+
+def _superseded_record(recorded: dict, kept: Path, results: Path, why: str) -> dict:
+    episodes = recorded.get("episodes") or []
+    machine = recorded.get("machine") or {}
+    return {"file": str(kept.relative_to(results)), "why": why, "episodes": len(episodes),
+            "successes": sum(bool(e.get("success")) for e in episodes),
+            "seeds": [e.get("seed") for e in episodes], "git_commit": recorded.get("git_commit"),
+            "checkpoint_sha256": recorded.get("checkpoint_sha256"),
+            "machine": {k: machine.get(k) for k in ("processor", "cpu_id")},
+            "train_s": (recorded.get("wall_clock_s") or {}).get("train_s")}  # fmt: skip
+
+
+def supersede_cell(
+    spec: GridSpec, cell: Cell, recorded: dict, results: Path, work: Path, device: str, why: str,
+    runtime: EvalRuntime = EvalRuntime(),
+) -> dict:
+    """A finished cell with fewer episodes than ``cell.eval_episodes`` whose own training cannot give
+    them here (:func:`supersede_reason`, the ``why``), trained anew by its command and evaluated on all
+    the episodes (:func:`run_cell`). The old episodes are another training's, so none is kept in the
+    new cell: the old file is copied, byte for byte, to ``<results>/superseded/<cell>__<sha256[:12]>.json``
+    before anything runs (an interruption leaves the old cell in place and its copy, and a rerun
+    copies nothing again), and the new cell names it, with its result, under ``supersedes``. The
+    report lists each superseded cell beside its successor, so a result is never replaced unseen."""
+    path = results / f"{cell.name}.json"
+    data = path.read_bytes()
+    kept = results / SUPERSEDED_DIR / f"{cell.name}__{hashlib.sha256(data).hexdigest()[:12]}.json"
+    if not kept.exists():
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        tmp = kept.with_suffix(".json.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, kept)
+    logger.info("%s: superseded (%s); the old cell kept as %s, trained anew", cell.name, why, kept)
+    return run_cell(spec, cell, results, work, device, runtime,
+                    extra={"supersedes": _superseded_record(recorded, kept, results, why)})  # fmt: skip
 
 
 def retraining_outlook(recorded: dict, cpu_id: str | None) -> str:
@@ -951,7 +1058,9 @@ def grow_outlook(spec: GridSpec, cell: Cell, recorded: dict, work: Path, device:
 
     try:
         checkpoint, needs_retraining = _grow_source(spec, cell, recorded, work, device, retrain)
-    except FileNotFoundError:
+    except NotItsTraining as missing:
+        if missing.other_here:
+            return f"refused: {str(missing).removeprefix(cell.name + ': ')}"
         return f"its checkpoint is not here: pass --grow_retrain=true to retrain it; {retraining_outlook(recorded, _cpu_id())}"
     except ValueError as refused:
         return f"refused: {str(refused).removeprefix(cell.name + ': ')}"
@@ -1032,6 +1141,10 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
     if cfg.grid not in GRIDS:
         raise ValueError(f"unknown --grid={cfg.grid!r}; choose one of {sorted(GRIDS)}")
     spec = GRIDS[cfg.grid]
+    if cfg.grow_retrain and not cfg.grow_eval:
+        raise ValueError("--grow_retrain=true retrains cells to add episodes to them: pass it with --grow_eval=true")
+    if cfg.grow_supersede and not cfg.grow_eval:
+        raise ValueError("--grow_supersede=true trains anew cells that cannot grow: pass it with --grow_eval=true")
     overrides = {
         "steps": cfg.steps, "num_demos": cfg.num_demos, "batch_size": cfg.batch_size, "preset": cfg.preset,
         "num_points": cfg.num_points, "aux_batch_fraction": cfg.aux_batch_fraction, "eval_episodes": cfg.eval_episodes,
@@ -1062,8 +1175,6 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
             "them side by side), or the recorded values to resume this one"
             + ("" if cfg.grow_eval else " (--grow_eval=true adds evaluation episodes to finished cells)") + "."
         )
-    if cfg.grow_retrain and not cfg.grow_eval:
-        raise ValueError("--grow_retrain=true retrains cells to add episodes to them: pass it with --grow_eval=true")
     runtime = EvalRuntime(cfg.eval_async_envs, cfg.eval_video_from_observation)
     status = {}
     for i, cell in enumerate(cells, 1):
@@ -1071,6 +1182,30 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
         recorded = json.loads(path.read_text()) if path.exists() else None
         have = None if recorded is None else len(recorded.get("episodes") or [])
         if recorded is not None and cfg.grow_eval and have < cell.eval_episodes:
+            why = None
+            if cfg.grow_supersede:
+                try:
+                    why = supersede_reason(spec, cell, recorded, work, cfg.device, cfg.grow_retrain)
+                except ValueError as refused:
+                    if not cfg.dry_run:
+                        raise
+                    refused = str(refused).removeprefix(cell.name + ": ")
+                    status[cell.name] = f"to grow ({have} of {cell.eval_episodes} episodes; refused: {refused})"
+                    continue
+            if why is not None:
+                if cfg.dry_run:
+                    status[cell.name] = (f"to supersede ({have} of {cell.eval_episodes} episodes; {why}: trained anew "
+                                         f"and evaluated on all {cell.eval_episodes}, the old cell kept under "
+                                         f"{SUPERSEDED_DIR}/)")  # fmt: skip
+                    continue
+                logger.info("[%d/%d] %s: %d episodes, its training not here: training it anew ...", i, len(cells),
+                            cell.name, have)  # fmt: skip
+                result = supersede_cell(spec, cell, recorded, results, work, cfg.device, why, runtime)
+                successes = sum(e["success"] for e in result["episodes"])
+                logger.info("[%d/%d] %s: %d/%d successes (it had %d/%d)", i, len(cells), cell.name, successes,
+                            len(result["episodes"]), sum(e["success"] for e in recorded["episodes"]), have)  # fmt: skip
+                status[cell.name] = "superseded"
+                continue
             if cfg.dry_run:
                 outlook = grow_outlook(spec, cell, recorded, work, cfg.device, cfg.grow_retrain)
                 status[cell.name] = f"to grow ({have} of {cell.eval_episodes} episodes; {outlook})"

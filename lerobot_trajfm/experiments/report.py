@@ -239,7 +239,43 @@ def summarise(cells: list[dict], recording_columns: dict[str, dict] | None = Non
     for row in rows.values():
         del row["_by_episode"], row["_trainings"]
     return {"rows": list(rows.values()), "pairs": pairs, "budget_pairs": budget_pairs,
-            "demo_recordings": demo_recordings(cells, recording_columns)}  # fmt: skip
+            "demo_recordings": demo_recordings(cells, recording_columns),
+            "superseded": superseded_cells(cells)}  # fmt: skip
+
+
+def superseded_cells(cells: list[dict]) -> list[dict]:
+    """The cells that replaced an older result of theirs (the harness's ``--grow_supersede=true``:
+    trained anew where the old training could not give more episodes), each with the old result
+    (kept under ``superseded/``) and the successes of both on the evaluation seeds they share, so
+    that no result is replaced unseen."""
+    out = []
+    for cell in cells:
+        old = cell.get("supersedes")
+        if not old:
+            continue
+        episodes = cell["episodes"]
+        shared = set(old.get("seeds") or []) & {e["seed"] for e in episodes}
+        out.append({"cell": cell["cell"].get("name") or Path(cell.get("_path", "?")).stem,
+                    "source": str(Path(cell.get("_path", ".")).parent), "file": old.get("file"), "why": old.get("why"),
+                    "now": [sum(bool(e["success"]) for e in episodes), len(episodes)],
+                    "now_on_shared_seeds": sum(bool(e["success"]) for e in episodes if e["seed"] in shared),
+                    "then": [old.get("successes"), old.get("episodes")], "shared_seeds": len(shared),
+                    "now_git_commit": cell.get("git_commit"), "then_git_commit": old.get("git_commit"),
+                    "now_cpu": (cell.get("machine") or {}).get("cpu_id") or (cell.get("machine") or {}).get("processor"),
+                    "then_cpu": (old.get("machine") or {}).get("cpu_id") or (old.get("machine") or {}).get("processor")})  # fmt: skip
+    return sorted(out, key=lambda r: (r["source"], r["cell"]))
+
+
+def format_superseded_markdown(summary: dict) -> str:
+    """A line per superseded cell: its result now and the one it replaced (empty if none)."""
+    lines = []
+    for r in summary.get("superseded", []):
+        lines.append(f"- `{r['cell']}` ({r['source']}): now {r['now'][0]}/{r['now'][1]} (trained at "
+                     f"{(r['now_git_commit'] or '?')[:7]} on {r['now_cpu'] or '?'}); it replaced {r['then'][0]}/{r['then'][1]} "
+                     f"(trained at {(r['then_git_commit'] or '?')[:7]} on {r['then_cpu'] or '?'}; kept as `{r['file']}`), "
+                     f"because {r['why']}. On the {r['shared_seeds']} evaluation seeds both have: "
+                     f"{r['now_on_shared_seeds']} against {r['then'][0]} successes.")  # fmt: skip
+    return "\n".join(lines)
 
 
 def demo_recordings(cells: list[dict], recording_columns: dict[str, dict] | None = None) -> list[dict]:
@@ -732,6 +768,11 @@ def run(cfg: ReportConfig) -> dict:
     recordings = format_recordings_markdown(summary)
     if recordings:
         text += "\n## Demo recordings\n\n" + recordings + "\n"
+    superseded = format_superseded_markdown(summary)
+    if superseded:
+        text += ("\n## Superseded cells\n\nCells trained anew because their old training could not give the "
+                 "episodes asked for (`--grow_supersede=true`); only the new training counts above.\n\n"
+                 + superseded + "\n")  # fmt: skip
     budget_pairs = format_budget_pairs_markdown(summary)
     if budget_pairs:
         text += ("\n## Each method at two budgets\n\nThe larger budget (a) against the smaller (b), on the "
