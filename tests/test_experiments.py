@@ -1025,7 +1025,7 @@ def test_a_trajfm_cell_trained_before_its_training_reproduced_itself_is_not_retr
     assert harness.run(replace(retrain, grow_supersede=True, cells=names[:1])) == {names[0]: "superseded"}
     new = json.loads((tmp_path / "results" / f"{names[0]}.json").read_text())
     assert len(new["episodes"]) == 3 and new["supersedes"]["git_commit"] == before["git_commit"]
-    assert "did not reproduce itself" in new["supersedes"]["why"]
+    assert "did not reproduce itself" in new["supersedes"]["why"] and "--grow_supersede" not in new["supersedes"]["why"]
 
 
 def test_a_cell_that_cannot_grow_here_is_superseded_by_a_new_training_and_its_old_file_kept(tmp_path, monkeypatch):
@@ -1089,6 +1089,7 @@ def test_a_cell_that_cannot_grow_here_is_superseded_by_a_new_training_and_its_ol
     assert (results / f"{names[1]}.json").read_bytes() == old[names[1]]
     (said,) = harness.run(replace(variant, dry_run=True)).values()
     assert said.startswith("to supersede (2 of 3 episodes; the training kept here is another one")
+    assert "no retraining can reproduce" not in said  # its own training reproduces: only not kept here
     assert harness.run(variant) == {names[1]: "superseded"} and len(trainings) == n_trainings  # evaluated, not trained
     assert json.loads((results / f"{names[1]}.json").read_text())["train_curve"] == new["train_curve"]
     assert len(list((results / "superseded").iterdir())) == 2

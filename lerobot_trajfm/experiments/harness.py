@@ -920,8 +920,7 @@ def retraining_refusal(method: str, recorded: dict) -> str | None:
         return None
     return (f"it trained at {commit[:7]}, before {TRAJFM_REPRODUCIBLE_SINCE[:7]}, when a trajfm training did not "
             "reproduce itself on CPU (the condition gather's backward added with parallel atomics): a retraining "
-            "would be another policy; --grow_supersede=true trains it anew here (the old cell kept under "
-            "superseded/), or rerun the cell into another --results_dir")  # fmt: skip
+            "would be another policy")  # fmt: skip
 
 
 def _grow_source(
@@ -967,7 +966,8 @@ def _grow_source(
     if needs_retraining and cell.checkpoint is not None:
         raise ValueError(f"{name}: an intermediate checkpoint's cell is not retrained; grow its training's last-checkpoint cell")
     if needs_retraining and retrain and (refusal := retraining_refusal(cell.method, recorded)):
-        raise RetrainingRefused(f"{name}: {refusal}")
+        raise RetrainingRefused(f"{name}: {refusal}; --grow_supersede=true trains it anew here (the old cell kept "
+                                "under superseded/), or rerun the cell into another --results_dir")  # fmt: skip
     return checkpoint, needs_retraining
 
 
@@ -993,9 +993,11 @@ def supersede_reason(spec: GridSpec, cell: Cell, recorded: dict, work: Path, dev
         if kept.get("retrained_for_growth"):
             raise ValueError(f"{cell.name}: the training kept in its directory is a retraining for another cell's "
                              "growth; move it away to supersede the cell") from missing  # fmt: skip
-        return "the training kept here is another one than the cell was evaluated from"
-    except RetrainingRefused as refused:
-        return f"no retraining can reproduce it: {str(refused).removeprefix(cell.name + ': ')}"
+        refusal = retraining_refusal(cell.method, recorded)
+        return ("the training kept here is another one than the cell was evaluated from"
+                + ("" if refusal is None else f", and no retraining can reproduce the cell's: {refusal}"))  # fmt: skip
+    except RetrainingRefused:
+        return f"no retraining can reproduce it: {retraining_refusal(cell.method, recorded)}"
     return None
 
 
@@ -1198,8 +1200,8 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
                                          f"and evaluated on all {cell.eval_episodes}, the old cell kept under "
                                          f"{SUPERSEDED_DIR}/)")  # fmt: skip
                     continue
-                logger.info("[%d/%d] %s: %d episodes, its training not here: training it anew ...", i, len(cells),
-                            cell.name, have)  # fmt: skip
+                logger.info("[%d/%d] %s: %d episodes, cannot grow here (%s): superseding it ...", i, len(cells),
+                            cell.name, have, why)  # fmt: skip
                 result = supersede_cell(spec, cell, recorded, results, work, cfg.device, why, runtime)
                 successes = sum(e["success"] for e in result["episodes"])
                 logger.info("[%d/%d] %s: %d/%d successes (it had %d/%d)", i, len(cells), cell.name, successes,

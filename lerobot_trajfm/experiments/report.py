@@ -270,9 +270,9 @@ def format_superseded_markdown(summary: dict) -> str:
     """A line per superseded cell: its result now and the one it replaced (empty if none)."""
     lines = []
     for r in summary.get("superseded", []):
-        lines.append(f"- `{r['cell']}` ({r['source']}): now {r['now'][0]}/{r['now'][1]} (trained at "
+        lines.append(f"- `{r['cell']}` ({r['source']}): now {r['now'][0]}/{r['now'][1]} (run at "
                      f"{(r['now_git_commit'] or '?')[:7]} on {r['now_cpu'] or '?'}); it replaced {r['then'][0]}/{r['then'][1]} "
-                     f"(trained at {(r['then_git_commit'] or '?')[:7]} on {r['then_cpu'] or '?'}; kept as `{r['file']}`), "
+                     f"(run at {(r['then_git_commit'] or '?')[:7]} on {r['then_cpu'] or '?'}; kept as `{r['file']}`), "
                      f"because {r['why']}. On the {r['shared_seeds']} evaluation seeds both have: "
                      f"{r['now_on_shared_seeds']} against {r['then'][0]} successes.")  # fmt: skip
     return "\n".join(lines)
