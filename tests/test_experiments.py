@@ -1319,3 +1319,30 @@ def test_sim_table_wrapper_passes_the_paper_settings_to_the_harness(tmp_path):
     bad = subprocess.run(["bash", str(root / "examples" / "reproduce_sim_table.sh"), "--dry_run=true"],
                          env={**env, "AUX": "2"}, capture_output=True, text=True, timeout=600)  # fmt: skip
     assert bad.returncode != 0 and "--aux_batch_fraction must lie in (0, 1], got 2.0" in bad.stderr
+
+
+def test_git_commit_is_dirty_for_changed_code_not_for_the_results_the_harness_writes(tmp_path):
+    """A cell run after another one (whose JSON replaced a tracked file) runs clean code; a changed
+    source file, or a results dir that is the checkout itself, still makes it "-dirty"."""
+    import subprocess
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    results = tmp_path / "docs" / "results" / "grid"
+    results.mkdir(parents=True)
+    (tmp_path / "code.py").write_text("x = 1\n")
+    (results / "cell.json").write_text("{}\n")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "init")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True, text=True).stdout.strip()
+    assert harness.git_commit(results, root=tmp_path) == head
+    (results / "cell.json").write_text('{"episodes": []}\n')  # the previous cell's result
+    assert harness.git_commit(results, root=tmp_path) == head
+    assert harness.git_commit(root=tmp_path) == f"{head}-dirty"  # no results dir: every tracked change
+    assert harness.git_commit(tmp_path, root=tmp_path) == f"{head}-dirty"  # results dir = the checkout
+    assert harness.git_commit(tmp_path / "elsewhere", root=tmp_path) == f"{head}-dirty"
+    (tmp_path / "code.py").write_text("x = 2\n")
+    git("checkout", "-q", "--", "docs")
+    assert harness.git_commit(results, root=tmp_path) == f"{head}-dirty"  # the code changed

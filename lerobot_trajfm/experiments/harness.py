@@ -569,14 +569,22 @@ def evaluate(
     return {"episodes": episodes, "overall": info["overall"]}, seconds, cmd
 
 
-def git_commit() -> str | None:
-    """HEAD of the checkout this package runs from (with "-dirty" for uncommitted changes to tracked
-    files; new untracked files, e.g. results being written, do not count), or None."""
+def git_commit(results: Path | None = None, root: Path | None = None) -> str | None:
+    """HEAD of the checkout this package runs from (``root``), with "-dirty" for uncommitted changes
+    to tracked files, or None. New untracked files do not count, nor do changes under ``results``
+    (the results dir the harness itself writes: the previous cell's JSON, a regenerated report),
+    unless that dir is the checkout itself or holds this package's code."""
     try:
-        root = Path(__file__).resolve().parents[2]
+        root = (root or Path(__file__).resolve().parents[2]).resolve()
+        spec = []
+        if results is not None:
+            res = Path(results).resolve()
+            package = Path(__file__).resolve().parent.parent
+            if res.is_relative_to(root) and res != root and not package.is_relative_to(res):
+                spec = ["--", ".", f":(exclude){res.relative_to(root).as_posix()}"]
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True
+            ["git", "status", "--porcelain", "--untracked-files=no", *spec], cwd=root, capture_output=True, text=True
         ).stdout.strip()
         return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
@@ -703,7 +711,7 @@ def run_cell(
     from ..scripts.main_job import kept_demo_seeds
     from .initial_states import held_out_report
 
-    commit = git_commit()  # the code that runs this cell (HEAD may move while it runs)
+    commit = git_commit(results)  # the code that runs this cell (HEAD may move while it runs)
     clouds, data_times = prepare_data(spec, cell.task, work)
     checkpoint, training, train_cmd = train(spec, cell, clouds, work, device)
     train_s = training.get("seconds")
@@ -767,7 +775,8 @@ def _first_batch_size(recorded: dict, spec: GridSpec) -> int:
 
 
 def retrain_for_growth(
-    spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, runtime: EvalRuntime = EvalRuntime()
+    spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, runtime: EvalRuntime = EvalRuntime(),
+    results: Path | None = None,
 ) -> tuple[Path, dict]:
     """Train a finished cell again on this machine (its checkpoint went with another one) and prove
     that the new checkpoint is the cell's own before any episode is added to it; returns the
@@ -827,7 +836,7 @@ def retrain_for_growth(
             raise RuntimeError(why)
         checks.append(f"loss curve: {len(curve)} logged lines equal")
     record = {"train_s": training.get("seconds"), "train_reused": training["reused"], "train_command": train_cmd,
-              "data_s": data_times, "git_commit": git_commit(), "checks": checks}  # fmt: skip
+              "data_s": data_times, "git_commit": git_commit(results), "checks": checks}  # fmt: skip
     digest, wanted = checkpoint_digest(checkpoint), recorded.get("checkpoint_sha256")
     if wanted is not None:
         if digest != wanted:
@@ -1101,7 +1110,7 @@ def grow_cell(
     checkpoint, needs_retraining = _grow_source(spec, cell, recorded, work, device, retrain)
     retraining = None
     if needs_retraining:  # not the training that made the cell: check it
-        checkpoint, retraining = retrain_for_growth(spec, cell, recorded, work, device, runtime)
+        checkpoint, retraining = retrain_for_growth(spec, cell, recorded, work, device, runtime, results)
         digest = retraining["checkpoint_sha256"]
     else:
         digest = checkpoint_digest(checkpoint)
@@ -1110,7 +1119,7 @@ def grow_cell(
                 f"{name}: the checkpoint here ({checkpoint}) has other weights than the cell recorded "
                 f"(sha256 {digest}, recorded {recorded['checkpoint_sha256']}); the cell is left as it was"
             )
-    commit = git_commit()
+    commit = git_commit(results)
     evaluation, eval_s, eval_cmd = evaluate(
         spec, cell, checkpoint, work, device, first=len(have), runtime=runtime
     )
