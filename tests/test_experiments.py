@@ -1071,6 +1071,10 @@ def test_a_cell_that_cannot_grow_here_is_superseded_by_a_new_training_and_its_ol
     with pytest.raises(RuntimeError, match="interrupted"):
         harness.run(supersede)
     assert (results / f"{names[0]}.json").read_bytes() == old[names[0]]
+    # resumed on the finished new training: the supersede keeps the reason it began with, not "the
+    # training kept here is another one" (that training is its own)
+    (said,) = harness.run(replace(supersede, dry_run=True)).values()
+    assert said.startswith("to supersede (2 of 3 episodes; its training is not on this machine and --grow")
     fail_eval = False
     assert harness.run(supersede) == {names[0]: "superseded"}
     (kept,) = (results / "superseded").iterdir()
@@ -1079,6 +1083,7 @@ def test_a_cell_that_cannot_grow_here_is_superseded_by_a_new_training_and_its_ol
     assert [e["seed"] for e in new["episodes"]] == [100000, 100001, 100002] and new["cell"]["eval_episodes"] == 3
     assert new["supersedes"]["file"] == f"superseded/{kept.name}" and new["supersedes"]["episodes"] == 2
     assert new["supersedes"]["successes"] == 1 and new["supersedes"]["seeds"] == [100000, 100001]
+    assert new["supersedes"]["why"] == "its training is not on this machine and --grow_retrain is off"
     assert new["train_curve"][0]["loss"] != json.loads(old[names[0]])["train_curve"][0]["loss"]
     assert harness.run(supersede) == {names[0]: "finished earlier"}
     # the variant of that training: the training here is the new one, not the one it was evaluated from

@@ -504,13 +504,14 @@ def checkpoint_digest(checkpoint: Path) -> str | None:
 
 def train(
     spec: GridSpec, cell: Cell, clouds: Path, work: Path, device: str, retrained_for: str | None = None,
-    watch=None,
+    watch=None, superseding: dict | None = None,
 ) -> tuple[Path, dict, list[str]]:
     """Train (or reuse a finished training with identical flags); returns the checkpoint and the
     training's record (its own wall-clock and loss curve, kept with it, so a reusing cell reports them
     too, with ``reused: true``). ``retrained_for``: the finished cell this training redoes
     (:func:`retrain_for_growth`), kept in its record so that episodes are never added to that cell
-    from it unchecked. ``watch``: see :func:`_run`."""
+    from it unchecked. ``watch``: see :func:`_run`. ``superseding``: the supersede this training
+    belongs to (:func:`supersede_cell`), kept in its record so that a resumed one keeps its reason."""
     out, cmd = train_command(spec, cell, clouds, work, device)
     done = out / "trajfm_train_done.json"
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
@@ -525,6 +526,8 @@ def train(
     record = {"seconds": seconds, "command": cmd, "curve": training_curve(log.read_text(errors="replace"), log_freq)}
     if retrained_for is not None:
         record["retrained_for_growth"] = retrained_for
+    if superseding is not None:
+        record["superseding"] = superseding
     write_json_atomic(done, record, indent=None)  # the marker appears whole or not at all
     return checkpoint, {**record, "reused": False}, cmd
 
@@ -702,10 +705,11 @@ def data_fingerprint(data: Path, clouds: str = "demos_pointclouds") -> dict:
 
 def run_cell(
     spec: GridSpec, cell: Cell, results: Path, work: Path, device: str, runtime: EvalRuntime = EvalRuntime(),
-    extra: dict | None = None,
+    extra: dict | None = None, superseding: dict | None = None,
 ) -> dict:
     """Train (or reuse the training of) ``cell``, evaluate it and write its JSON, with ``extra``
-    fields (e.g. :func:`supersede_cell`'s ``supersedes``) added to the record."""
+    fields (e.g. :func:`supersede_cell`'s ``supersedes``) added to the record; ``superseding``: see
+    :func:`train`."""
     from ..scripts.benchmark import machine
 
     from ..scripts.main_job import kept_demo_seeds
@@ -713,7 +717,7 @@ def run_cell(
 
     commit = git_commit(results)  # the code that runs this cell (HEAD may move while it runs)
     clouds, data_times = prepare_data(spec, cell.task, work)
-    checkpoint, training, train_cmd = train(spec, cell, clouds, work, device)
+    checkpoint, training, train_cmd = train(spec, cell, clouds, work, device, superseding=superseding)
     train_s = training.get("seconds")
     if cell.checkpoint is not None:
         checkpoint = cell_checkpoint(spec, cell, checkpoint.parents[2])
@@ -891,11 +895,13 @@ class RetrainingRefused(ValueError):
 class NotItsTraining(FileNotFoundError):
     """The cell's own training is not on this machine: none is there, or (``other_here``) the finished
     training in its directory is another one (its loss curve is not the one the cell recorded, e.g. a
-    training that superseded another cell of the same training, :func:`supersede_cell`)."""
+    training that superseded another cell of the same training, :func:`supersede_cell`), whose record
+    (``trajfm_train_done.json``) is ``kept``."""
 
-    def __init__(self, message: str, other_here: bool = False):
+    def __init__(self, message: str, other_here: bool = False, kept: dict | None = None):
         super().__init__(message)
         self.other_here = other_here
+        self.kept = kept or {}
 
 
 def _same_curve(now: list[dict], recorded: list[dict]) -> bool:
@@ -956,13 +962,13 @@ def _grow_source(
         )
     checkpoint = cell_checkpoint(spec, cell, out)
     marker = _read_train_done(out / "trajfm_train_done.json") if checkpoint.exists() else None
-    recorded_curve = json.loads(json.dumps(recorded.get("train_curve") or []))
+    recorded_curve = recorded.get("train_curve") or []
     if marker is not None and recorded_curve and marker.get("curve") and not _same_curve(marker["curve"], recorded_curve):
         raise NotItsTraining(
             f"{name}: the training kept in {out} is another one than the cell was evaluated from (its loss curve "
             "differs from the cell's); move it away to retrain the cell, --grow_supersede=true evaluates it as the "
             "cell anew (the old cell kept under superseded/), or rerun the cell into another --results_dir",
-            other_here=True,
+            other_here=True, kept=marker,
         )
     if marker is None and not retrain:
         raise NotItsTraining(
@@ -983,13 +989,26 @@ def _grow_source(
 SUPERSEDED_DIR = "superseded"
 
 
-def supersede_reason(spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, retrain: bool) -> str | None:
+def _superseded_copy(results: Path, cell: Cell) -> Path:
+    """Where :func:`supersede_cell` keeps the finished file of ``cell`` it replaces (named by its sha256)."""
+    data = (results / f"{cell.name}.json").read_bytes()
+    return results / SUPERSEDED_DIR / f"{cell.name}__{hashlib.sha256(data).hexdigest()[:12]}.json"
+
+
+def supersede_reason(
+    spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, retrain: bool,
+    results: Path | None = None,
+) -> str | None:
     """Why ``--grow_supersede=true`` trains ``cell`` anew instead of growing it, or None where it grows
     (from its checkpoint here, or by the retraining ``--grow_retrain`` asks for). Only a cell whose own
     training cannot give the episodes here is superseded: its training is not on this machine and is
     not retrained (``retrain`` off, or its retraining refused before anything runs). What else a grow
     refuses (another training directory, other seeds, an intermediate checkpoint's cell: supersede its
-    training's last-checkpoint cell, or rerun it into another results dir) is raised as it is."""
+    training's last-checkpoint cell, or rerun it into another results dir) is raised as it is.
+
+    A supersede interrupted after its new training finished is resumed with the reason it started
+    with (its training's record keeps it), not with "the training kept here is another one": that
+    training is the supersede's own (``results``: the cell's results dir, to tell)."""
     try:
         _grow_source(spec, cell, recorded, work, device, retrain)
     except NotItsTraining as missing:
@@ -998,7 +1017,11 @@ def supersede_reason(spec: GridSpec, cell: Cell, recorded: dict, work: Path, dev
                              "another --results_dir") from missing  # fmt: skip
         if not missing.other_here:
             return "its training is not on this machine" + ("" if retrain else " and --grow_retrain is off")
-        kept = _read_train_done(train_command(spec, cell, Path(), work, device)[0] / "trajfm_train_done.json") or {}
+        kept = missing.kept
+        began = kept.get("superseding") or {}
+        if results is not None and began.get("cell") == cell.name and \
+                began.get("file") == str(_superseded_copy(results, cell).relative_to(results)):  # fmt: skip
+            return began["why"]  # this cell's own supersede, resumed
         if kept.get("retrained_for_growth"):
             raise ValueError(f"{cell.name}: the training kept in its directory is a retraining for another cell's "
                              "growth; move it away to supersede the cell") from missing  # fmt: skip
@@ -1032,16 +1055,16 @@ def supersede_cell(
     before anything runs (an interruption leaves the old cell in place and its copy, and a rerun
     copies nothing again), and the new cell names it, with its result, under ``supersedes``. The
     report lists each superseded cell beside its successor, so a result is never replaced unseen."""
-    path = results / f"{cell.name}.json"
-    data = path.read_bytes()
-    kept = results / SUPERSEDED_DIR / f"{cell.name}__{hashlib.sha256(data).hexdigest()[:12]}.json"
+    data = (results / f"{cell.name}.json").read_bytes()
+    kept = _superseded_copy(results, cell)
     if not kept.exists():
         kept.parent.mkdir(parents=True, exist_ok=True)
         tmp = kept.with_suffix(".json.tmp")
         tmp.write_bytes(data)
         os.replace(tmp, kept)
     logger.info("%s: superseded (%s); the old cell kept as %s, trained anew", cell.name, why, kept)
-    return run_cell(spec, cell, results, work, device, runtime,
+    superseding = {"cell": cell.name, "file": str(kept.relative_to(results)), "why": why}
+    return run_cell(spec, cell, results, work, device, runtime, superseding=superseding,
                     extra={"supersedes": _superseded_record(recorded, kept, results, why)})  # fmt: skip
 
 
@@ -1196,7 +1219,7 @@ def run(cfg: ExperimentConfig) -> dict[str, str]:
             why = None
             if cfg.grow_supersede:
                 try:
-                    why = supersede_reason(spec, cell, recorded, work, cfg.device, cfg.grow_retrain)
+                    why = supersede_reason(spec, cell, recorded, work, cfg.device, cfg.grow_retrain, results)
                 except ValueError as refused:
                     if not cfg.dry_run:
                         raise

@@ -243,6 +243,12 @@ def summarise(cells: list[dict], recording_columns: dict[str, dict] | None = Non
             "superseded": superseded_cells(cells)}  # fmt: skip
 
 
+def _cpu_name(record: dict) -> str | None:
+    """A cell's (or superseded cell's) CPU: its model (``machine.cpu_id``), else its processor name."""
+    machine = record.get("machine") or {}
+    return machine.get("cpu_id") or machine.get("processor")
+
+
 def superseded_cells(cells: list[dict]) -> list[dict]:
     """The cells that replaced an older result of theirs (the harness's ``--grow_supersede=true``:
     trained anew where the old training could not give more episodes), each with the old result
@@ -261,8 +267,7 @@ def superseded_cells(cells: list[dict]) -> list[dict]:
                     "now_on_shared_seeds": sum(bool(e["success"]) for e in episodes if e["seed"] in shared),
                     "then": [old.get("successes"), old.get("episodes")], "shared_seeds": len(shared),
                     "now_git_commit": cell.get("git_commit"), "then_git_commit": old.get("git_commit"),
-                    "now_cpu": (cell.get("machine") or {}).get("cpu_id") or (cell.get("machine") or {}).get("processor"),
-                    "then_cpu": (old.get("machine") or {}).get("cpu_id") or (old.get("machine") or {}).get("processor")})  # fmt: skip
+                    "now_cpu": _cpu_name(cell), "then_cpu": _cpu_name(old)})  # fmt: skip
     return sorted(out, key=lambda r: (r["source"], r["cell"]))
 
 
