@@ -996,8 +996,7 @@ def _superseded_copy(results: Path, cell: Cell) -> Path:
 
 
 def supersede_reason(
-    spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, retrain: bool,
-    results: Path | None = None,
+    spec: GridSpec, cell: Cell, recorded: dict, work: Path, device: str, retrain: bool, results: Path
 ) -> str | None:
     """Why ``--grow_supersede=true`` trains ``cell`` anew instead of growing it, or None where it grows
     (from its checkpoint here, or by the retraining ``--grow_retrain`` asks for). Only a cell whose own
@@ -1008,7 +1007,7 @@ def supersede_reason(
 
     A supersede interrupted after its new training finished is resumed with the reason it started
     with (its training's record keeps it), not with "the training kept here is another one": that
-    training is the supersede's own (``results``: the cell's results dir, to tell)."""
+    training is the supersede's own (``results``: the cell's results dir, where its copy would be kept)."""
     try:
         _grow_source(spec, cell, recorded, work, device, retrain)
     except NotItsTraining as missing:
@@ -1019,9 +1018,8 @@ def supersede_reason(
             return "its training is not on this machine" + ("" if retrain else " and --grow_retrain is off")
         kept = missing.kept
         began = kept.get("superseding") or {}
-        if results is not None and began.get("cell") == cell.name and \
-                began.get("file") == str(_superseded_copy(results, cell).relative_to(results)):  # fmt: skip
-            return began["why"]  # this cell's own supersede, resumed
+        if began.get("file") == str(_superseded_copy(results, cell).relative_to(results)):
+            return began["why"]  # this cell's own supersede (its copy is named by cell and file), resumed
         if kept.get("retrained_for_growth"):
             raise ValueError(f"{cell.name}: the training kept in its directory is a retraining for another cell's "
                              "growth; move it away to supersede the cell") from missing  # fmt: skip
@@ -1063,7 +1061,7 @@ def supersede_cell(
         tmp.write_bytes(data)
         os.replace(tmp, kept)
     logger.info("%s: superseded (%s); the old cell kept as %s, trained anew", cell.name, why, kept)
-    superseding = {"cell": cell.name, "file": str(kept.relative_to(results)), "why": why}
+    superseding = {"file": str(kept.relative_to(results)), "why": why}
     return run_cell(spec, cell, results, work, device, runtime, superseding=superseding,
                     extra={"supersedes": _superseded_record(recorded, kept, results, why)})  # fmt: skip
 
