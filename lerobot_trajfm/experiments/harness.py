@@ -989,9 +989,11 @@ def _grow_source(
 SUPERSEDED_DIR = "superseded"
 
 
-def _superseded_copy(results: Path, cell: Cell) -> Path:
-    """Where :func:`supersede_cell` keeps the finished file of ``cell`` it replaces (named by its sha256)."""
-    data = (results / f"{cell.name}.json").read_bytes()
+def _superseded_copy(results: Path, cell: Cell, data: bytes | None = None) -> Path:
+    """Where :func:`supersede_cell` keeps the finished file of ``cell`` it replaces (named by the sha256
+    of its bytes, ``data``, read from the file where not given)."""
+    if data is None:
+        data = (results / f"{cell.name}.json").read_bytes()
     return results / SUPERSEDED_DIR / f"{cell.name}__{hashlib.sha256(data).hexdigest()[:12]}.json"
 
 
@@ -1054,7 +1056,7 @@ def supersede_cell(
     copies nothing again), and the new cell names it, with its result, under ``supersedes``. The
     report lists each superseded cell beside its successor, so a result is never replaced unseen."""
     data = (results / f"{cell.name}.json").read_bytes()
-    kept = _superseded_copy(results, cell)
+    kept = _superseded_copy(results, cell, data)
     if not kept.exists():
         kept.parent.mkdir(parents=True, exist_ok=True)
         tmp = kept.with_suffix(".json.tmp")
