@@ -138,6 +138,15 @@ def test_report_with_training_seeds_and_phases(tmp_path):
     assert (pair["a"], pair["b"], pair["minus_this_success_pct"]["mean"]) == ("trajfm", "ddpm", pytest.approx(62.5))
     assert "## Every pair of methods" in text and "| microwave-kettle | 800 | trajfm | ddpm | +62 [" in text
     assert "| 6.00 [" in text
+    # every training on 4 episodes: the episodes column is the total alone
+    assert "| 2 | 8 |" in text and "| 8 (" not in text
+    # trainings evaluated on different numbers of episodes: each one's count after the total
+    (tmp_path / "grown").mkdir()
+    for i, flags in enumerate([[True, False], [True, True, True, False]]):
+        (tmp_path / "grown" / f"{i}.json").write_text(json.dumps(_fake_cell("trajfm", 800, flags, seed=i)))
+    grown = report.run(report.ReportConfig(results_dir=tmp_path / "grown", plot=False))
+    assert grown["rows"][0]["episodes_by_seed"] == {"0": 2, "1": 4}
+    assert "| 2 | 6 (2, 4) | 67 [" in (tmp_path / "grown" / "report.md").read_text()
     # one seed and no phases: neither extra column
     (tmp_path / "x").mkdir()
     (tmp_path / "x" / "a.json").write_text(json.dumps(_fake_cell("trajfm", 800, [True])))

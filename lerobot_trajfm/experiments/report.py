@@ -201,6 +201,7 @@ def summarise(cells: list[dict], recording_columns: dict[str, dict] | None = Non
         for label, e in episodes:
             by_seed[label].append(float(e["success"]))
         row["success_pct_by_seed"] = {label: 100 * sum(v) / len(v) for label, v in by_seed.items() if v}
+        row["episodes_by_seed"] = {label: len(v) for label, v in by_seed.items() if v}
         if len(by_seed) > 1:
             c_low, c_high = cluster_bootstrap_mean_interval([v for v in by_seed.values() if v])
             row["success_ci_seeds_pct"] = [100 * c_low, 100 * c_high]
@@ -526,6 +527,15 @@ def _seeds_label(row: dict) -> str:
     return str(seeds) if seeds == trainings else f"{seeds} ({trainings} trainings)"
 
 
+def _episodes_label(row: dict) -> str:
+    """The row's episodes; where its trainings were evaluated on different numbers of episodes
+    (cells grown from 20 to 50), each training's count follows, in the per-seed column's order."""
+    counts = list((row.get("episodes_by_seed") or {}).values())
+    if len(set(counts)) > 1:
+        return f"{row['episodes']} ({', '.join(map(str, counts))})"
+    return str(row["episodes"])
+
+
 def format_markdown(summary: dict) -> str:
     """The report's table. The per-seed column appears when some row has several training seeds,
     the demos column when rows trained on different sets of demos, the S1 columns when some task
@@ -548,7 +558,7 @@ def format_markdown(summary: dict) -> str:
     for r in rows:
         minutes = ", ".join("?" if t is None else f"{t / 60:.1f}" for t in r["train_s"])
         cols = [r["task"], r["method"], _steps_label(r), *([_demos_label(r)] if demos else []), minutes,
-                _seeds_label(r), str(r["episodes"]),
+                _seeds_label(r), _episodes_label(r),
                 f"{r['success_pct']:.0f} [{r['success_ci_pct'][0]:.0f}, {r['success_ci_pct'][1]:.0f}]"]  # fmt: skip
         if seeds:
             per_seed = ", ".join(f"{v:.0f}" if label.isdigit() else f"{v:.0f} (seed {label.replace(' (', ', ')[:-1]})"
