@@ -138,6 +138,22 @@ def test_report_with_training_seeds_and_phases(tmp_path):
     assert (pair["a"], pair["b"], pair["minus_this_success_pct"]["mean"]) == ("trajfm", "ddpm", pytest.approx(62.5))
     assert "## Every pair of methods" in text and "| microwave-kettle | 800 | trajfm | ddpm | +62 [" in text
     assert "| 6.00 [" in text
+    # each training seed alone: seed 0 (1,1,0,0)-(0,0,0,0) = +50, seed 1 (1,1,1,1)-(1,0,0,0) = +75, each an
+    # ordinary paired bootstrap over that seed's 4 evaluation seeds; reward ratio 4/1 at seed 1, none at
+    # seed 0 (ddpm's reward there is 0)
+    seed0, seed1 = pair["by_training"]
+    assert (seed0["a"], seed0["b"], seed1["a"], seed1["b"]) == ("0", "0", "1", "1")
+    alone = paired_difference(dict(enumerate([1, 1, 1, 1])), dict(enumerate([1, 0, 0, 0])))
+    assert {k: seed1["minus_this_success_pct"][k] for k in alone} == pytest.approx(
+        {k: (v if k.startswith("n_") else 100 * v) for k, v in alone.items()}
+    )
+    assert seed1["minus_this_success_pct"]["low"] == pytest.approx(25.0)
+    assert seed0["minus_this_success_pct"]["mean"] == pytest.approx(50.0)
+    assert seed0["minus_this_s1_pct"]["mean"] == seed1["minus_this_s1_pct"]["mean"] == pytest.approx(50.0)
+    assert "over_this_reward_ratio" not in seed0 and seed1["over_this_reward_ratio"]["ratio"] == pytest.approx(4.0)
+    assert "## Every pair of methods, per training seed" in text
+    assert "| microwave-kettle | 800 | trajfm | ddpm | 1 | +75 [+25, +100] (4 pairs) |" in text
+    assert "| microwave-kettle | 800 | trajfm | ddpm | 0 | +50 [" in text
     # every training on 4 episodes: the episodes column is the total alone
     assert "| 2 | 8 |" in text and "| 8 (" not in text
     # trainings evaluated on different numbers of episodes: each one's count after the total

@@ -442,6 +442,20 @@ def _compare(a: dict, b: dict) -> dict:
     comparison item 4 of the protocol asks for, since MetaWorld v3's reward scale is not the
     paper's v2 one). Empty if they share no episode."""
     match = match_trainings(a, b)
+    out = _compare_groups(a, b, match)
+    if not out:
+        return {}
+    if any(len(ga) > 1 or len(gb) > 1 or a["_trainings"][ga[0]][1] != b["_trainings"][gb[0]][1] for ga, gb in match):
+        out["trainings_paired"] = {" + ".join(ga): " + ".join(gb) for ga, gb in match}
+    if len(match) > 1:  # each matched training (or group) alone: the per-seed numbers the pooled ones hide
+        out["by_training"] = [{"a": " + ".join(ga), "b": " + ".join(gb), **compared}
+                              for ga, gb in match if (compared := _compare_groups(a, b, [(ga, gb)]))]  # fmt: skip
+    return out
+
+
+def _compare_groups(a: dict, b: dict, match: list[tuple[tuple[str, ...], tuple[str, ...]]]) -> dict:
+    """:func:`_compare`'s numbers on the episodes of the matched trainings ``match`` only (one entry:
+    that training pair alone, an ordinary paired bootstrap over its evaluation seeds)."""
 
     def per_pair(row: dict, side: int, outcome: str) -> dict:
         return {(" + ".join(group[0]), ev): v for group in match
@@ -462,8 +476,6 @@ def _compare(a: dict, b: dict) -> dict:
     ratio = paired_ratio_of_means(*rewards, cluster=lambda key: key[0])
     if ratio is not None:
         out["over_this_reward_ratio"] = ratio
-    if any(len(ga) > 1 or len(gb) > 1 or a["_trainings"][ga[0]][1] != b["_trainings"][gb[0]][1] for ga, gb in match):
-        out["trainings_paired"] = {" + ".join(ga): " + ".join(gb) for ga, gb in match}
     return out
 
 
@@ -488,6 +500,21 @@ def format_pairs_markdown(summary: dict) -> str:
     demos = _several_demo_sets(summary["rows"])
     return _pairs_table(pairs, ["task", "train steps" + (", demos" if demos else ""), "a", "b"],
                         lambda p: [p["task"], _budget_label(p, demos), p["a"], p["b"]])  # fmt: skip
+
+
+def format_pairs_by_training_markdown(summary: dict) -> str:
+    """The pairs of :func:`format_pairs_markdown` that span several training seeds, one line per
+    matched training (``a``'s training / ``b``'s where their labels differ): each seed's own paired
+    difference and reward ratio, over that seed's shared evaluation episodes only. Empty where no
+    pair spans two trainings."""
+    pairs = [p for p in summary.get("pairs", []) if p.get("by_training")]
+    if not pairs:
+        return ""
+    demos = _several_demo_sets(summary["rows"])
+    lines = [{**t, "_pair": p} for p in pairs for t in p["by_training"]]
+    return _pairs_table(lines, ["task", "train steps" + (", demos" if demos else ""), "a", "b", "training"],
+                        lambda t: [t["_pair"]["task"], _budget_label(t["_pair"], demos), t["_pair"]["a"],
+                                   t["_pair"]["b"], t["a"] if t["a"] == t["b"] else f"{t['a']} / {t['b']}"])  # fmt: skip
 
 
 def format_budget_pairs_markdown(summary: dict) -> str:
@@ -780,6 +807,12 @@ def run(cfg: ReportConfig) -> dict:
     if pairs:
         text += ("\n## Every pair of methods\n\nOn the (training seed, evaluation seed) episodes both have, "
                  "clustered by training seed.\n\n" + pairs + "\n")  # fmt: skip
+    by_training = format_pairs_by_training_markdown(summary)
+    if by_training:
+        text += ("\n## Every pair of methods, per training seed\n\nThe pairs above that span several trainings, "
+                 "each training against its partner alone, on that training's shared evaluation seeds (an "
+                 "ordinary paired bootstrap over them; `a / b` where the partners' labels differ).\n\n"
+                 + by_training + "\n")  # fmt: skip
     recordings = format_recordings_markdown(summary)
     if recordings:
         text += "\n## Demo recordings\n\n" + recordings + "\n"
