@@ -339,7 +339,8 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     # data, and not with the file's metadata (the HF writer's random fingerprint: a re-recording)
     assert len(prints) == 1
     assert len(set(weights.values())) == 2  # two methods, two trainings, two policies
-    assert json.loads(next(iter(prints))).keys() == {"demos_rgbd", "demos_pointclouds", "fingerprint_of", "demos_rgbd_columns"}
+    assert json.loads(next(iter(prints))).keys() == {
+        "demos_rgbd", "demos_pointclouds", "fingerprint_of", "demos_rgbd_columns", "demos_pointclouds_channels"}
     data = next((work / "data").iterdir())  # the one task's demos
     clouds = harness._clouds_name(harness.GRIDS["smoke"])  # 64 points: demos_pointclouds_64pts
     fingerprint = lambda: harness.data_fingerprint(data, clouds)  # noqa: E731
@@ -365,6 +366,21 @@ def test_smoke_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     assert changed == ["observation.state"]
     shift = [a - b for a, b in zip(columns_after["observation.state"]["mean"], columns_before["observation.state"]["mean"])]
     assert shift == pytest.approx([1e-3] * len(shift), rel=1e-3, abs=1e-5)
+    # the channel fingerprints tell a change of the clouds' colour from one of their geometry
+    channels = before["demos_pointclouds_channels"]
+    assert channels.keys() == {k for k in original.column_names if k.startswith("observation.point_cloud.")} != set()
+    name = next(iter(channels))
+    assert channels[name].keys() == {"xyz", "rgb"} and len(channels[name]["rgb"]["mean"]) == 3
+    column, field = original.column_names.index(name), original.schema.field(name)
+    recoloured = [[[*p[:3], *(c * 0.5 for c in p[3:])] for p in frame] for frame in original[name].to_pylist()]
+    storage = pa.array(recoloured, getattr(field.type, "storage_type", field.type))
+    array = pa.ExtensionArray.from_storage(field.type, storage) if isinstance(field.type, pa.ExtensionType) else storage
+    pq.write_table(original.set_column(column, field, array), path)
+    after = harness.cloud_channel_fingerprints(data / clouds)
+    assert {k: v for k, v in after.items() if k != name} == {k: v for k, v in channels.items() if k != name}
+    assert after[name]["xyz"] == channels[name]["xyz"] and after[name]["rgb"]["sha256"] != channels[name]["rgb"]["sha256"]
+    total_before = sum(channels[name]["rgb"]["mean"])  # the colour halved in one frame table: its mean falls
+    assert 0 < sum(after[name]["rgb"]["mean"]) < total_before
     path.write_bytes(saved)
     with pytest.raises(FileNotFoundError, match="no frame tables"):  # a wrong directory is no fingerprint
         harness.data_fingerprint(data)
@@ -1304,6 +1320,14 @@ def test_growing_a_cell_whose_checkpoint_is_gone_retrains_it_and_proves_it_is_th
     checkpoint_gone()
     n = trainings()
     with pytest.raises(ValueError, match=r"the demos on this machine .*'c'.* are not the ones it trained on .*'a'"):
+        harness.run(replace(retrain, eval_episodes=7))
+    assert trainings() == n and json.loads(path.read_text()) == grown
+    # a cell that recorded its clouds' channels: the refusal says which channels differ (here colour only)
+    cam = "observation.point_cloud.cam"
+    grown["data_fingerprint"]["demos_pointclouds_channels"] = {cam: {"xyz": {"sha256": "x"}, "rgb": {"sha256": "r"}}}
+    path.write_text(json.dumps(grown))
+    monkeypatch.setattr(harness, "cloud_channel_fingerprints", lambda d: {cam: {"xyz": {"sha256": "x"}, "rgb": {"sha256": "s"}}})
+    with pytest.raises(ValueError, match=r"\(clouds differ in: observation\.point_cloud\.cam rgb\)"):
         harness.run(replace(retrain, eval_episodes=7))
     assert trainings() == n and json.loads(path.read_text()) == grown
 

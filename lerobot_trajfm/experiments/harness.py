@@ -663,6 +663,75 @@ def column_fingerprints(dataset: Path) -> dict[str, dict]:
     return out
 
 
+CLOUD_COLUMN_PREFIX = "observation.point_cloud."
+
+
+def cloud_channel_fingerprints(dataset: Path) -> dict[str, dict]:
+    """Per point-cloud column (``observation.point_cloud.<camera>``, (frames, N, 3 | 6)) of a
+    LeRobot dataset's frame tables: ``xyz`` and, where the clouds carry colour, ``rgb``, each the
+    sha256 (16 hex digits) of those channels' float32 values and their mean per channel over all
+    points (6 significant digits). Two builds of one recording's clouds whose
+    :func:`table_fingerprint` differ can then be told apart: geometry (depth, calibration,
+    sampling) or colour only (the RGB frames, which the recorder stores as video: another encoder
+    or decoder gives other pixels from the same render)."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    paths = sorted((dataset / "data").rglob("*.parquet"))
+    if not paths:
+        raise FileNotFoundError(f"no frame tables (data/**/*.parquet) under {dataset}: not a LeRobot dataset")
+    digests: dict[tuple[str, str], "hashlib._Hash"] = {}
+    sums: dict[tuple[str, str], np.ndarray] = {}
+    counts: dict[str, int] = {}
+    for path in paths:
+        parquet = pq.ParquetFile(path)
+        names = [n for n in parquet.schema_arrow.names if n.startswith(CLOUD_COLUMN_PREFIX)]
+        for batch in parquet.iter_batches(batch_size=256, columns=names):
+            for name, column in zip(names, batch.columns, strict=True):
+                if isinstance(column.type, pa.ExtensionType):  # e.g. the Hugging Face writer's Array2D
+                    column = column.storage
+                frames = len(column)
+                flat = column
+                while pa.types.is_list(flat.type) or pa.types.is_fixed_size_list(flat.type) or pa.types.is_large_list(flat.type):
+                    flat = pc.list_flatten(flat)
+                values = np.asarray(flat.to_numpy(zero_copy_only=False), dtype=np.float32)
+                n = _cloud_points(column)
+                points = values.reshape(frames * n, values.size // max(1, frames * n))
+                parts = {"xyz": points[:, :3]} | ({"rgb": points[:, 3:]} if points.shape[1] > 3 else {})
+                for part, array in parts.items():
+                    key = (name, part)
+                    digests.setdefault(key, hashlib.sha256()).update(np.ascontiguousarray(array).tobytes())
+                    sums[key] = sums.get(key, 0) + array.astype(np.float64).sum(axis=0)
+                counts[name] = counts.get(name, 0) + len(points)
+    out: dict[str, dict] = {}
+    for (name, part), digest in digests.items():
+        mean = sums[(name, part)] / max(1, counts[name])
+        out.setdefault(name, {})[part] = {"sha256": digest.hexdigest()[:16], "mean": [float(f"{v:.6g}") for v in mean]}
+    return out
+
+
+def _clouds_differ(recorded: dict, clouds: Path) -> str:
+    """Where a cell's record has :func:`cloud_channel_fingerprints` (cells from 2026-12-24 on): which
+    channels of which clouds differ from those built here, as a clause for an error message."""
+    then = recorded.get("demos_pointclouds_channels")
+    if not then:
+        return ""
+    now = cloud_channel_fingerprints(clouds)
+    parts = [f"{name} {part}" for name in sorted(set(then) | set(now)) for part in ("xyz", "rgb")
+             if (then.get(name) or {}).get(part, {}).get("sha256") != (now.get(name) or {}).get(part, {}).get("sha256")]  # fmt: skip
+    return f" (clouds differ in: {', '.join(parts)})" if parts else " (the clouds' channels are equal)"
+
+
+def _cloud_points(column) -> int:
+    """Points per frame of a (frames, N, C) list column (N of its first frame; 1 if empty)."""
+    import pyarrow.compute as pc
+
+    lengths = pc.list_value_length(column)
+    return int(lengths[0].as_py()) if len(lengths) else 1
+
+
 def _numeric_rows(column) -> "np.ndarray | None":
     """A numeric (or fixed-size list / nested list of numeric) Arrow column as (frames, dims)
     float64, or None for anything else (images, strings)."""
@@ -700,6 +769,7 @@ def data_fingerprint(data: Path, clouds: str = "demos_pointclouds") -> dict:
     out = {"demos_rgbd": table_fingerprint(data / "demos_rgbd"), "demos_pointclouds": table_fingerprint(data / clouds)}
     out["fingerprint_of"] = "table content"
     out["demos_rgbd_columns"] = column_fingerprints(data / "demos_rgbd")
+    out["demos_pointclouds_channels"] = cloud_channel_fingerprints(data / clouds)
     return out
 
 
@@ -814,8 +884,8 @@ def retrain_for_growth(
         there = {k: fingerprint.get(k) for k in here}
         if here != there:
             raise ValueError(
-                f"{name}: the demos on this machine ({here}) are not the ones it trained on ({there}): a training on "
-                f"them would be another cell; rerun it into another --results_dir (report: 'Demo recordings')"
+                f"{name}: the demos on this machine ({here}) are not the ones it trained on ({there}){_clouds_differ(fingerprint, clouds)}: "
+                f"a training on them would be another cell; rerun it into another --results_dir (report: 'Demo recordings')"
             )
         checks.append("demos: same table fingerprints")
     recorded_curve = recorded.get("train_curve") or []
