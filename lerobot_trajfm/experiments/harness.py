@@ -663,9 +663,6 @@ def column_fingerprints(dataset: Path) -> dict[str, dict]:
     return out
 
 
-CLOUD_COLUMN_PREFIX = "observation.point_cloud."
-
-
 def cloud_channel_fingerprints(dataset: Path) -> dict[str, dict]:
     """Per point-cloud column (``observation.point_cloud.<camera>``, (frames, N, 3 | 6)) of a
     LeRobot dataset's frame tables: ``xyz`` and, where the clouds carry colour, ``rgb``, each the
@@ -679,6 +676,9 @@ def cloud_channel_fingerprints(dataset: Path) -> dict[str, dict]:
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
+    from ..processors.rgbd_to_point_cloud import POINT_CLOUD_KEY
+
+    prefix = POINT_CLOUD_KEY.format(camera="")
     paths = sorted((dataset / "data").rglob("*.parquet"))
     if not paths:
         raise FileNotFoundError(f"no frame tables (data/**/*.parquet) under {dataset}: not a LeRobot dataset")
@@ -687,18 +687,14 @@ def cloud_channel_fingerprints(dataset: Path) -> dict[str, dict]:
     counts: dict[str, int] = {}
     for path in paths:
         parquet = pq.ParquetFile(path)
-        names = [n for n in parquet.schema_arrow.names if n.startswith(CLOUD_COLUMN_PREFIX)]
+        names = [n for n in parquet.schema_arrow.names if n.startswith(prefix)]
         for batch in parquet.iter_batches(batch_size=256, columns=names):
             for name, column in zip(names, batch.columns, strict=True):
                 if isinstance(column.type, pa.ExtensionType):  # e.g. the Hugging Face writer's Array2D
                     column = column.storage
-                frames = len(column)
-                flat = column
-                while pa.types.is_list(flat.type) or pa.types.is_fixed_size_list(flat.type) or pa.types.is_large_list(flat.type):
-                    flat = pc.list_flatten(flat)
-                values = np.asarray(flat.to_numpy(zero_copy_only=False), dtype=np.float32)
-                n = _cloud_points(column)
-                points = values.reshape(frames * n, values.size // max(1, frames * n))
+                rows = pc.list_flatten(column)  # (frames, N, C) -> one row per point
+                values = np.asarray(pc.list_flatten(rows).to_numpy(zero_copy_only=False), dtype=np.float32)
+                points = values.reshape(len(rows), values.size // max(1, len(rows)))
                 parts = {"xyz": points[:, :3]} | ({"rgb": points[:, 3:]} if points.shape[1] > 3 else {})
                 for part, array in parts.items():
                     key = (name, part)
@@ -722,14 +718,6 @@ def _clouds_differ(recorded: dict, clouds: Path) -> str:
     parts = [f"{name} {part}" for name in sorted(set(then) | set(now)) for part in ("xyz", "rgb")
              if (then.get(name) or {}).get(part, {}).get("sha256") != (now.get(name) or {}).get(part, {}).get("sha256")]  # fmt: skip
     return f" (clouds differ in: {', '.join(parts)})" if parts else " (the clouds' channels are equal)"
-
-
-def _cloud_points(column) -> int:
-    """Points per frame of a (frames, N, C) list column (N of its first frame; 1 if empty)."""
-    import pyarrow.compute as pc
-
-    lengths = pc.list_value_length(column)
-    return int(lengths[0].as_py()) if len(lengths) else 1
 
 
 def _numeric_rows(column) -> "np.ndarray | None":
