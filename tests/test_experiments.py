@@ -621,8 +621,33 @@ def test_cells_on_another_recording_of_the_demos_are_flagged(tmp_path):
     assert summary["pairs"], "cells on both recordings are still compared"
     # clouds of another point count from the same demos are not another recording
     cells["trajfm_s1"]["data_fingerprint"]["demos_rgbd"] = "aaaa"
-    (tmp_path / "trajfm_s1.json").write_text(json.dumps(cells["trajfm_s1"]))
+    for name, points in (("ddpm_s0", 256), ("trajfm_s0", 256), ("trajfm_s1", 512)):
+        cells[name]["grid"]["num_points"] = points
+        (tmp_path / f"{name}.json").write_text(json.dumps(cells[name]))
     assert report.summarise(report.load_cells(tmp_path))["demo_recordings"] == []
+    # ... but clouds of the same point count with other content are another build: named, with the
+    # channels that differ where both builds record them
+    xyz, rgb = {"sha256": "x1", "mean": [0.0, 0.0, 0.5]}, {"sha256": "r1", "mean": [0.5, 0.5, 0.5]}
+    cells["trajfm_s1"]["grid"]["num_points"] = 256
+    cells["trajfm_s1"]["data_fingerprint"]["demos_pointclouds_channels"] = {"observation.point_cloud.top": {"xyz": xyz, "rgb": rgb}}
+    (tmp_path / "trajfm_s1.json").write_text(json.dumps(cells["trajfm_s1"]))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    [group] = summary["demo_recordings"]
+    [recording] = group["recordings"]
+    assert recording["cloud_builds"] == [{"num_points": 256, "builds": [
+        {"demos_pointclouds": "aaaa", "cells": ["ddpm_s0", "trajfm_s0"]}, {"demos_pointclouds": "bbbb", "cells": ["trajfm_s1"]}],
+        "differing_channels": None, "channels_compared": 1}]  # fmt: skip
+    text = (tmp_path / "report.md").read_text()
+    assert "one recording whose clouds were built more than once with other content" in text
+    assert ("256 points, 2 builds: clouds aaaa: 2 cells (ddpm_s0, trajfm_s0); clouds bbbb: 1 cells (trajfm_s1); "
+            "channels not compared (1 of the builds record channel fingerprints") in text
+    cells["ddpm_s0"]["data_fingerprint"]["demos_pointclouds_channels"] = {
+        "observation.point_cloud.top": {"xyz": xyz, "rgb": {**rgb, "sha256": "r2"}}}
+    (tmp_path / "ddpm_s0.json").write_text(json.dumps(cells["ddpm_s0"]))
+    summary = report.run(report.ReportConfig(results_dir=tmp_path, plot=False))
+    assert summary["demo_recordings"][0]["recordings"][0]["cloud_builds"][0]["differing_channels"] == [
+        "observation.point_cloud.top rgb"]
+    assert "channels that differ: observation.point_cloud.top rgb" in (tmp_path / "report.md").read_text()
     # one recording: no warning; a byte-hashed (pre-2026-12-17) cell is not taken for another recording
     cells["trajfm_s1"]["data_fingerprint"] = {"demos_rgbd": "cccc", "demos_pointclouds": "dddd"}
     (tmp_path / "trajfm_s1.json").write_text(json.dumps(cells["trajfm_s1"]))

@@ -290,7 +290,12 @@ def demo_recordings(cells: list[dict], recording_columns: dict[str, dict] | None
     on CPUs that round differently), so the report's pairs across them compare the same seeds, not
     the same data. One entry per such (task, demos), each recording with its fingerprint, the
     fingerprints of the clouds built from it (several for several point counts), cells and CPUs.
-    Cells from before the content fingerprint (bytes hashed, which differ between any two
+    Also one entry per (task, demos) where one recording's clouds were built more than once at
+    one point count with other content (e.g. colour from the RGB videos decoded by another
+    libavcodec): the recording's ``cloud_builds`` then lists, per such point count, each build's
+    cloud fingerprint and cells, and the cloud channels that differ between the builds that
+    record them (``demos_pointclouds_channels``, cells from 2026-12-24 on; None with fewer than
+    two). Cells from before the content fingerprint (bytes hashed, which differ between any two
     recordings) are left out of the check. A recording's column fingerprints come from its cells,
     else from ``recording_columns`` (by table fingerprint)."""
     groups: dict[tuple, dict[tuple, dict]] = defaultdict(dict)
@@ -303,6 +308,12 @@ def demo_recordings(cells: list[dict], recording_columns: dict[str, dict] | None
             fp["demos_rgbd"], {"demos_rgbd": fp["demos_rgbd"], "demos_pointclouds": set(), "cells": [], "processors": set()}
         )
         recording["demos_pointclouds"].add(fp["demos_pointclouds"])
+        points = cell["grid"].get("num_points")  # unknown for a cell that did not record it: not compared
+        if points is not None:
+            build = recording.setdefault("_builds", {}).setdefault(int(points), {}).setdefault(
+                fp["demos_pointclouds"], {"demos_pointclouds": fp["demos_pointclouds"], "cells": []})
+            build["cells"].append(Path(cell.get("_path", cell["cell"].get("name", "?"))).stem)
+            build["channels"] = build.get("channels") or fp.get("demos_pointclouds_channels")
         columns = fp.get("demos_rgbd_columns") or (recording_columns or {}).get(fp["demos_rgbd"])
         if columns and "columns" not in recording:
             recording["columns"] = columns
@@ -311,7 +322,9 @@ def demo_recordings(cells: list[dict], recording_columns: dict[str, dict] | None
         recording["processors"].add(" ".join(filter(None, [machine.get("processor") or "?", machine.get("cpu_id")])))
     out = []
     for (task, num_demos, demo_seed), recordings in sorted(groups.items()):
-        if len(recordings) > 1:
+        for r in recordings.values():
+            r["cloud_builds"] = _cloud_builds(r.pop("_builds", {}))
+        if len(recordings) > 1 or any(r["cloud_builds"] for r in recordings.values()):
             listed = [{**r, "demos_pointclouds": sorted(r["demos_pointclouds"]), "cells": sorted(r["cells"]),
                        "processors": sorted(r["processors"])} for r in recordings.values()]  # fmt: skip
             listed = sorted(listed, key=lambda r: (-len(r["cells"]), r["demos_rgbd"]))
@@ -323,6 +336,28 @@ def demo_recordings(cells: list[dict], recording_columns: dict[str, dict] | None
             if entry["differing_columns"] is not None and len(with_columns) < len(recordings):
                 entry["columns_compared_between"] = with_columns  # the others predate column fingerprints
             out.append(entry)
+    return out
+
+
+def _cloud_builds(builds: dict[int, dict[str, dict]]) -> list[dict]:
+    """Per point count with more than one cloud fingerprint (``{points: {fingerprint: build}}``
+    from :func:`demo_recordings`): the builds, most cells first, and the cloud channels
+    (``<column> xyz`` / ``<column> rgb``) whose sha256 differs between the builds that record
+    channel fingerprints (None with fewer than two such builds)."""
+    out = []
+    for points, by_fp in sorted(builds.items()):
+        if len(by_fp) < 2:
+            continue
+        listed = sorted(({"demos_pointclouds": b["demos_pointclouds"], "cells": sorted(b["cells"])} for b in by_fp.values()),
+                        key=lambda b: (-len(b["cells"]), b["demos_pointclouds"]))  # fmt: skip
+        channels = [b["channels"] for b in by_fp.values() if b.get("channels")]
+        differing = None
+        if len(channels) >= 2:
+            names = sorted(set().union(*channels))
+            differing = [f"{name} {part}" for name in names for part in ("xyz", "rgb")
+                         if len({(c.get(name) or {}).get(part, {}).get("sha256") for c in channels}) > 1]  # fmt: skip
+        out.append({"num_points": points, "builds": listed, "differing_channels": differing,
+                    "channels_compared": len(channels)})  # fmt: skip
     return out
 
 
@@ -355,11 +390,24 @@ def format_recordings_markdown(summary: dict) -> str:
     lines = []
     for group in summary.get("demo_recordings", []):
         demos = _demos_label(group)
-        lines.append(f"- **{group['task']}, {demos} demos: {len(group['recordings'])} recordings of the same demo seeds** "
-                     "(their frame tables differ in content), so pairs across them compare the same seeds, not the same data:")  # fmt: skip
+        if len(group["recordings"]) > 1:
+            lines.append(f"- **{group['task']}, {demos} demos: {len(group['recordings'])} recordings of the same demo seeds** "
+                         "(their frame tables differ in content), so pairs across them compare the same seeds, not the same data:")  # fmt: skip
+        else:
+            lines.append(f"- **{group['task']}, {demos} demos: one recording whose clouds were built more than once with "
+                         "other content**, so pairs across the builds compare the same frames, not the same clouds:")  # fmt: skip
         for r in group["recordings"]:
             lines.append(f"  - rgbd {r['demos_rgbd']}, clouds {', '.join(r['demos_pointclouds'])} (on {', '.join(r['processors'])}): "
                          f"{len(r['cells'])} cells ({', '.join(r['cells'])})")  # fmt: skip
+            for b in r.get("cloud_builds", []):
+                builds = "; ".join(f"clouds {x['demos_pointclouds']}: {len(x['cells'])} cells ({', '.join(x['cells'])})"
+                                   for x in b["builds"])  # fmt: skip
+                if b["differing_channels"] is not None:
+                    verdict = f"channels that differ: {', '.join(b['differing_channels']) or 'none'}"
+                else:
+                    verdict = (f"channels not compared ({b['channels_compared']} of the builds record channel "
+                               "fingerprints, cells from 2026-12-24 on)")  # fmt: skip
+                lines.append(f"    - {b['num_points']} points, {len(b['builds'])} builds: {builds}; {verdict}")
         differing = group.get("differing_columns")
         if differing is not None:
             listed = ", ".join(name if gap is None else f"{name} (means up to {gap:.2g} apart)" if gap
