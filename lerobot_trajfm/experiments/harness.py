@@ -714,9 +714,9 @@ def _clouds_differ(recorded: dict, clouds: Path) -> str:
     then = recorded.get("demos_pointclouds_channels")
     if not then:
         return ""
-    now = cloud_channel_fingerprints(clouds)
-    parts = [f"{name} {part}" for name in sorted(set(then) | set(now)) for part in ("xyz", "rgb")
-             if (then.get(name) or {}).get(part, {}).get("sha256") != (now.get(name) or {}).get(part, {}).get("sha256")]  # fmt: skip
+    from .report import differing_cloud_channels
+
+    parts = differing_cloud_channels([then, cloud_channel_fingerprints(clouds)])
     return f" (clouds differ in: {', '.join(parts)})" if parts else " (the clouds' channels are equal)"
 
 

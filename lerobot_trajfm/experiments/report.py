@@ -351,14 +351,19 @@ def _cloud_builds(builds: dict[int, dict[str, dict]]) -> list[dict]:
         listed = sorted(({"demos_pointclouds": b["demos_pointclouds"], "cells": sorted(b["cells"])} for b in by_fp.values()),
                         key=lambda b: (-len(b["cells"]), b["demos_pointclouds"]))  # fmt: skip
         channels = [b["channels"] for b in by_fp.values() if b.get("channels")]
-        differing = None
-        if len(channels) >= 2:
-            names = sorted(set().union(*channels))
-            differing = [f"{name} {part}" for name in names for part in ("xyz", "rgb")
-                         if len({(c.get(name) or {}).get(part, {}).get("sha256") for c in channels}) > 1]  # fmt: skip
+        differing = differing_cloud_channels(channels) if len(channels) >= 2 else None
         out.append({"num_points": points, "builds": listed, "differing_channels": differing,
                     "channels_compared": len(channels)})  # fmt: skip
     return out
+
+
+def differing_cloud_channels(builds: list[dict]) -> list[str]:
+    """The cloud channels (``<column> xyz`` / ``<column> rgb``) whose sha256 differs between
+    builds' ``demos_pointclouds_channels`` (``harness.cloud_channel_fingerprints``); a channel some
+    build lacks counts as differing."""
+    names = sorted(set().union(*builds))
+    return [f"{name} {part}" for name in names for part in ("xyz", "rgb")
+            if len({(b.get(name) or {}).get(part, {}).get("sha256") for b in builds}) > 1]  # fmt: skip
 
 
 def differing_columns(recordings: list[dict | None]) -> dict[str, float | None] | None:
