@@ -130,7 +130,11 @@ def test_report_with_training_seeds_and_phases(tmp_path):
     assert rows["ddpm"]["trajfm_minus_this_progress_pct"]["mean"] == pytest.approx(25.0)
     text = (tmp_path / "report.md").read_text()
     assert "success % per seed" in text and "trajfm - this, S1 points" in text and "progress x 100" in text
-    assert "| 50, 100 [" in text and "+62 [" in text and "(8 pairs, 2 seeds) | +50 [" in text
+    # per-seed S1 next to per-seed success, each interval after a semicolon
+    assert rows["trajfm"]["s1_pct_by_seed"] == {"0": 75.0, "1": 100.0}
+    assert rows["ddpm"]["s1_pct_by_seed"] == {"0": 25.0, "1": 50.0}
+    assert "S1 % per seed" in text and "| 75, 100; [" in text and "| 25, 50; [" in text
+    assert "| 50, 100; [" in text and "+62 [" in text and "(8 pairs, 2 seeds) | +50 [" in text
     assert "| 53.8 [" in text and text.count("(8 pairs, 2 seeds)") == 3 + 3  # main table and the pairs table
     # reward = success here: trajfm 6 of 8, ddpm 1 of 8 -> ratio 6
     assert rows["ddpm"]["trajfm_over_this_reward_ratio"]["ratio"] == pytest.approx(6.0)
@@ -777,7 +781,7 @@ def test_one_training_seed_on_two_recordings_is_two_trainings(tmp_path):
     c = pairs[("consistency_fm", "ddpm")]
     assert c["minus_this_success_pct"]["n_pairs"] == 4 and c["minus_this_success_pct"]["mean"] == pytest.approx(50.0)
     text = (tmp_path / "report.md").read_text()
-    assert "| 2 (3 trainings) | 12 |" in text and "50 (seed 0, demos aaaaaaaa), 0 (seed 0, demos bbbbbbbb), 25" in text
+    assert "| 2 (3 trainings) | 12 |" in text and "50 (seed 0, demos aaaaaaaa), 0 (seed 0, demos bbbbbbbb), 25 (seed 1); [" in text
     # the same training (same seed, same recording) in two files is still counted once, refused
     (tmp_path / "ddpm_s0_amd_again.json").write_text(json.dumps(cells["ddpm_s0_amd"]))
     with pytest.raises(ValueError, match=r"two results for .*method=ddpm .*seed=0 .*recording aaaaaaaaaa"):

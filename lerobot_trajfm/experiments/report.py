@@ -209,6 +209,13 @@ def summarise(cells: list[dict], recording_columns: dict[str, dict] | None = Non
             s1 = sum(e["s1_success"] for _, e in episodes)
             s1_low, s1_high = wilson_interval(s1, n)
             row.update(s1_pct=100 * s1 / n, s1_ci_pct=[100 * s1_low, 100 * s1_high])
+            s1_by_seed: dict[str, list[float]] = {label: [] for label in labels}
+            for label, e in episodes:
+                s1_by_seed[label].append(float(e["s1_success"]))
+            row["s1_pct_by_seed"] = {label: 100 * sum(v) / len(v) for label, v in s1_by_seed.items() if v}
+            if len(s1_by_seed) > 1:
+                c_low, c_high = cluster_bootstrap_mean_interval([v for v in s1_by_seed.values() if v])
+                row["s1_ci_seeds_pct"] = [100 * c_low, 100 * c_high]
         if all("progress" in e for _, e in episodes):  # FR3 cells since the env's graded reward
             progress = [e["progress"] for _, e in episodes]
             row.update(progress_mean=sum(progress) / n, progress_ci=list(bootstrap_mean_interval(progress)))
@@ -616,9 +623,22 @@ def _episodes_label(row: dict) -> str:
     return str(row["episodes"])
 
 
+def _per_seed(by_seed: dict[str, float] | None, ci: list[float] | None) -> str:
+    """A row's per-training percentages in the order of its trainings, then the interval over
+    seeds and episodes after a semicolon (so that it cannot be read as the last training's). Where
+    a seed ran on several recordings every value names its training, ``"50 (seed 0, demos
+    aaaaaaaa), 25 (seed 1)"``; otherwise the values are the seeds' in order, ``"50, 25"``."""
+    if not by_seed:
+        return ""
+    named = not all(label.isdigit() for label in by_seed)
+    values = ", ".join(f"{v:.0f} (seed {label.replace(' (', ', ').removesuffix(')')})" if named else f"{v:.0f}"
+                       for label, v in by_seed.items())  # fmt: skip
+    return values + (f"; [{ci[0]:.0f}, {ci[1]:.0f}]" if ci else "")
+
+
 def format_markdown(summary: dict) -> str:
-    """The report's table. The per-seed column appears when some row has several training seeds,
-    the demos column when rows trained on different sets of demos, the S1 columns when some task
+    """The report's table. The per-seed columns (success, and S1 where a task has phases) appear
+    when some row has several training seeds, the demos column when rows trained on different sets of demos, the S1 columns when some task
     has phases, the progress columns when some row has graded progress (FR3: the episode's best,
     0-1; shown x 100)."""
     rows = summary["rows"]
@@ -630,6 +650,7 @@ def format_markdown(summary: dict) -> str:
             "success % [95% Wilson]"]  # fmt: skip
     head += ["success % per seed [95% seeds + episodes bootstrap]"] if seeds else []
     head += ["S1 % [95%]"] if phases else []
+    head += ["S1 % per seed [95% seeds + episodes bootstrap]"] if phases and seeds else []
     head += ["progress x 100 [95% bootstrap]"] if graded else []
     head += ["reward [95% bootstrap]", "trajfm - this, success points [95%]", "trajfm / this, reward [95%]"]
     head += ["trajfm - this, S1 points [95%]"] if phases else []
@@ -641,12 +662,11 @@ def format_markdown(summary: dict) -> str:
                 _seeds_label(r), _episodes_label(r),
                 f"{r['success_pct']:.0f} [{r['success_ci_pct'][0]:.0f}, {r['success_ci_pct'][1]:.0f}]"]  # fmt: skip
         if seeds:
-            per_seed = ", ".join(f"{v:.0f}" if label.isdigit() else f"{v:.0f} (seed {label.replace(' (', ', ')[:-1]})"
-                                 for label, v in r["success_pct_by_seed"].items())  # fmt: skip
-            ci = r.get("success_ci_seeds_pct")
-            cols.append(per_seed + (f" [{ci[0]:.0f}, {ci[1]:.0f}]" if ci else ""))
+            cols.append(_per_seed(r.get("success_pct_by_seed"), r.get("success_ci_seeds_pct")))
         if phases:
             cols.append(f"{r['s1_pct']:.0f} [{r['s1_ci_pct'][0]:.0f}, {r['s1_ci_pct'][1]:.0f}]" if "s1_pct" in r else "")
+            if seeds:
+                cols.append(_per_seed(r.get("s1_pct_by_seed"), r.get("s1_ci_seeds_pct")))
         if graded:
             pm, pci = r.get("progress_mean"), r.get("progress_ci")
             cols.append(f"{100 * pm:.1f} [{100 * pci[0]:.1f}, {100 * pci[1]:.1f}]" if pm is not None else "")
