@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -158,6 +158,23 @@ def _replicate_labels(members: list[dict]) -> list[str]:
             else f"{c['cell']['seed']} (demos {_recording(c)[:8]})" for c in members]  # fmt: skip
 
 
+def _per_training(
+    episodes: list[tuple[str, dict]], labels: list[str], key: str
+) -> tuple[dict[str, float], list[float] | None]:
+    """Percent of episodes with ``key`` (``success``, ``s1_success``) per training label, in the
+    order of ``labels``, and where there are several trainings the two-stage (trainings, then
+    their episodes) bootstrap interval of the mean, in percent; None for one training."""
+    by_label: dict[str, list[float]] = {label: [] for label in labels}
+    for label, e in episodes:
+        by_label[label].append(float(e[key]))
+    by_label = {label: v for label, v in by_label.items() if v}
+    pct = {label: 100 * sum(v) / len(v) for label, v in by_label.items()}
+    if len(by_label) < 2:
+        return pct, None
+    low, high = cluster_bootstrap_mean_interval(list(by_label.values()))
+    return pct, [100 * low, 100 * high]
+
+
 def summarise(cells: list[dict], recording_columns: dict[str, dict] | None = None) -> dict:
     """The report's rows, pairs of methods, budget pairs and demo recordings over ``cells``;
     ``recording_columns`` (:func:`load_recording_columns`) supplies column fingerprints for
@@ -197,25 +214,18 @@ def summarise(cells: list[dict], recording_columns: dict[str, dict] | None = Non
             "train_s": [c["wall_clock_s"].get("train_s") for c in members],
             "train_curves": {label: c["train_curve"] for label, c in zip(labels, members) if c.get("train_curve")},
         }  # fmt: skip
-        by_seed: dict[str, list[float]] = {label: [] for label in labels}
-        for label, e in episodes:
-            by_seed[label].append(float(e["success"]))
-        row["success_pct_by_seed"] = {label: 100 * sum(v) / len(v) for label, v in by_seed.items() if v}
-        row["episodes_by_seed"] = {label: len(v) for label, v in by_seed.items() if v}
-        if len(by_seed) > 1:
-            c_low, c_high = cluster_bootstrap_mean_interval([v for v in by_seed.values() if v])
-            row["success_ci_seeds_pct"] = [100 * c_low, 100 * c_high]
+        row["success_pct_by_seed"], ci = _per_training(episodes, labels, "success")
+        counts = Counter(label for label, _ in episodes)
+        row["episodes_by_seed"] = {label: counts[label] for label in row["success_pct_by_seed"]}
+        if ci:
+            row["success_ci_seeds_pct"] = ci
         if all("s1_success" in e for _, e in episodes):
             s1 = sum(e["s1_success"] for _, e in episodes)
             s1_low, s1_high = wilson_interval(s1, n)
             row.update(s1_pct=100 * s1 / n, s1_ci_pct=[100 * s1_low, 100 * s1_high])
-            s1_by_seed: dict[str, list[float]] = {label: [] for label in labels}
-            for label, e in episodes:
-                s1_by_seed[label].append(float(e["s1_success"]))
-            row["s1_pct_by_seed"] = {label: 100 * sum(v) / len(v) for label, v in s1_by_seed.items() if v}
-            if len(s1_by_seed) > 1:
-                c_low, c_high = cluster_bootstrap_mean_interval([v for v in s1_by_seed.values() if v])
-                row["s1_ci_seeds_pct"] = [100 * c_low, 100 * c_high]
+            row["s1_pct_by_seed"], ci = _per_training(episodes, labels, "s1_success")
+            if ci:
+                row["s1_ci_seeds_pct"] = ci
         if all("progress" in e for _, e in episodes):  # FR3 cells since the env's graded reward
             progress = [e["progress"] for _, e in episodes]
             row.update(progress_mean=sum(progress) / n, progress_ci=list(bootstrap_mean_interval(progress)))
@@ -638,8 +648,8 @@ def _per_seed(by_seed: dict[str, float] | None, ci: list[float] | None) -> str:
 
 def format_markdown(summary: dict) -> str:
     """The report's table. The per-seed columns (success, and S1 where a task has phases) appear
-    when some row has several training seeds, the demos column when rows trained on different sets of demos, the S1 columns when some task
-    has phases, the progress columns when some row has graded progress (FR3: the episode's best,
+    when some row has several training seeds, the demos column when rows trained on different sets
+    of demos, the S1 columns when some task has phases, the progress columns when some row has graded progress (FR3: the episode's best,
     0-1; shown x 100)."""
     rows = summary["rows"]
     demos = _several_demo_sets(rows)
