@@ -60,6 +60,7 @@ from pathlib import Path
 import draccus
 
 from ..datasets.io import write_json_atomic
+from .report import differing_cloud_channels
 
 logger = logging.getLogger(__name__)
 
@@ -714,8 +715,6 @@ def _clouds_differ(recorded: dict, clouds: Path) -> str:
     then = recorded.get("demos_pointclouds_channels")
     if not then:
         return ""
-    from .report import differing_cloud_channels
-
     parts = differing_cloud_channels([then, cloud_channel_fingerprints(clouds)])
     return f" (clouds differ in: {', '.join(parts)})" if parts else " (the clouds' channels are equal)"
 

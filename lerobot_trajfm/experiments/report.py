@@ -215,8 +215,7 @@ def summarise(cells: list[dict], recording_columns: dict[str, dict] | None = Non
             "train_curves": {label: c["train_curve"] for label, c in zip(labels, members) if c.get("train_curve")},
         }  # fmt: skip
         row["success_pct_by_seed"], ci = _per_training(episodes, labels, "success")
-        counts = Counter(label for label, _ in episodes)
-        row["episodes_by_seed"] = {label: counts[label] for label in row["success_pct_by_seed"]}
+        row["episodes_by_seed"] = dict(Counter(label for label, _ in episodes))  # in the trainings' order
         if ci:
             row["success_ci_seeds_pct"] = ci
         if all("s1_success" in e for _, e in episodes):
@@ -649,8 +648,8 @@ def _per_seed(by_seed: dict[str, float] | None, ci: list[float] | None) -> str:
 def format_markdown(summary: dict) -> str:
     """The report's table. The per-seed columns (success, and S1 where a task has phases) appear
     when some row has several training seeds, the demos column when rows trained on different sets
-    of demos, the S1 columns when some task has phases, the progress columns when some row has graded progress (FR3: the episode's best,
-    0-1; shown x 100)."""
+    of demos, the S1 columns when some task has phases, the progress columns when some row has
+    graded progress (FR3: the episode's best, 0-1; shown x 100)."""
     rows = summary["rows"]
     demos = _several_demo_sets(rows)
     seeds = any(len(r["training_seeds"]) > 1 for r in rows)
