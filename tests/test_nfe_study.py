@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
 
 from lerobot_trajfm.core.solvers import integrate
-from lerobot_trajfm.scripts.nfe_study import NFEStudyConfig, chunk_errors, run, steps_for
+from lerobot_trajfm.scripts.nfe_study import NFEStudyConfig, chunk_errors, default_label, run, steps_for
 
 
 def test_steps_for_spends_exactly_the_budget():
@@ -80,9 +82,21 @@ def test_nfe_study_runs_on_three_checkpoints_and_writes_json_and_png(three_check
         # more evaluations, closer to the fine-step solution (both solvers converge)
         for rows in policy["curves"].values():
             assert rows[1]["integration_error"]["mean"] < rows[0]["integration_error"]["mean"]
-    # the same command twice: the same windows and noise, the same numbers
-    again = run(cfg)
+    assert [p["label"] for p in saved["policies"]] == ["trajfm (trajfm)", "consistency_fm (consistency_fm)", "ddpm (ddpm)"]
+    assert saved["policies"][1]["cfm_delta"] == 0.7 and "cfm_delta" not in ddpm
+    # the same command twice: the same windows and noise, the same numbers; --labels names the curves
+    again = run(replace(cfg, labels=["a", "b", "c"]))
     assert again["policies"][0]["curves"] == result["policies"][0]["curves"]
+    assert [p["label"] for p in again["policies"]] == ["a", "b", "c"]
+
+
+def test_default_label_names_lcfm_hyperparameters_other_than_the_papers():
+    path = Path("outputs/train/microwave-kettle/03322bb988_seed2/checkpoints/last/pretrained_model")
+    flowpolicy = {"objective": "consistency_fm", "cfm_delta": 0.01, "cfm_alpha": 1e-5}
+    assert default_label(flowpolicy, path) == "consistency_fm, delta 0.01, alpha 1e-05 (03322bb988_seed2)"
+    paper = {"objective": "consistency_fm", "cfm_delta": 0.7, "cfm_alpha": 0.8}
+    assert default_label(paper, path) == "consistency_fm (03322bb988_seed2)"
+    assert default_label({"objective": "ddpm"}, Path("ckpt")) == "ddpm (ckpt)"
 
 
 def test_nfe_study_rejects_bad_input_early(tmp_path, toy_dataset_root):
@@ -90,3 +104,6 @@ def test_nfe_study_rejects_bad_input_early(tmp_path, toy_dataset_root):
         NFEStudyConfig(dataset_repo_id="x")
     with pytest.raises(FileNotFoundError, match="no config.json"):
         NFEStudyConfig(policy_paths=[tmp_path], dataset_repo_id="x")
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(ValueError, match="--labels: 2 labels for 1"):
+        NFEStudyConfig(policy_paths=[tmp_path], dataset_repo_id="x", labels=["a", "b"])

@@ -4,7 +4,8 @@
         --policy_paths='[outputs/.../trajfm/checkpoints/last/pretrained_model, outputs/.../cfm/...]' \
         --dataset_repo_id=local/assembly-v3_pointclouds \
         --dataset_root=outputs/experiments/metaworld_cpu/data/assembly-v3/demos_pointclouds \
-        --output_dir=docs/results/nfe_assembly-v3
+        --output_dir=docs/results/nfe_assembly-v3 \
+        --labels='[trajfm seed 0, consistency_fm seed 0]'   # optional: the legend's names
 
 The paper's claim behind RK4 at few steps: a trajectory-consistent field (Traj-Consistent FM)
 can be integrated with far fewer evaluations than a field trained with the Consistency-FM loss
@@ -49,6 +50,9 @@ SOLVERS = ("euler", "rk4")
 @dataclass
 class NFEStudyConfig:
     policy_paths: list[Path] = field(default_factory=list)  # pretrained_model directories (flow objectives)
+    # one name per policy for the JSON and the PNG legend (default: the objective, its L_CFM delta and
+    # alpha where they are not the paper's, and the training directory's name)
+    labels: list[str] = field(default_factory=list)
     dataset_repo_id: str = ""
     dataset_root: Path | None = None
     output_dir: Path = Path("outputs/nfe_study")
@@ -66,6 +70,10 @@ class NFEStudyConfig:
         for path in self.policy_paths:
             if not (Path(path) / "config.json").is_file():
                 raise FileNotFoundError(f"--policy_paths: {path} has no config.json (a pretrained_model directory?)")
+        if self.labels and len(self.labels) != len(self.policy_paths):
+            raise ValueError(f"--labels: {len(self.labels)} labels for {len(self.policy_paths)} --policy_paths (one each)")
+        if len(set(self.labels)) != len(self.labels):
+            raise ValueError(f"--labels must be distinct, got {self.labels}")
         if not self.dataset_repo_id:
             raise ValueError("--dataset_repo_id is required (the dataset the observation windows come from)")
         if not self.nfe or min(self.nfe) < 1:
@@ -158,6 +166,8 @@ def study_policy(cfg: NFEStudyConfig, path: Path, indices: list[int] | None) -> 
     result = {"path": str(path), "objective": policy_cfg.objective, "solver_configured": policy_cfg.solver,
               "num_inference_steps_configured": policy_cfg.num_inference_steps, "seconds": round(seconds, 1),
               "curves": {}}  # fmt: skip
+    if flow:  # L_CFM's hyperparameters tell Consistency FM as the paper configures it from FlowPolicy's
+        result.update(cfm_delta=policy_cfg.cfm_delta, cfm_alpha=policy_cfg.cfm_alpha)
     if not flow:
         result["sampler_to_demo"] = _summary(per_sample.pop("sampler_to_demo"))
         return result, sample_indices
@@ -214,6 +224,20 @@ def plot(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def default_label(policy: dict, path: Path) -> str:
+    """``"trajfm (3780482d9d_seed1)"``: the objective, then L_CFM's delta and alpha where they differ
+    from the paper's (``"consistency_fm, delta 0.01, alpha 1e-05 (...)"``: FlowPolicy's, which the
+    objective alone does not tell from the paper's Consistency FM), and the training directory."""
+    from ..policy.configuration_trajfm import TrajFMConfig
+
+    name = policy["objective"]
+    paper = (TrajFMConfig.cfm_delta, TrajFMConfig.cfm_alpha)
+    if "cfm_delta" in policy and (policy["cfm_delta"], policy["cfm_alpha"]) != paper:
+        name += f", delta {policy['cfm_delta']:g}, alpha {policy['cfm_alpha']:g}"
+    parts = Path(path).parts
+    return f"{name} ({parts[-4] if len(parts) >= 4 else path})"
+
+
 def run(cfg: NFEStudyConfig) -> dict:
     from .benchmark import machine
 
@@ -223,10 +247,10 @@ def run(cfg: NFEStudyConfig) -> dict:
     config["policy_paths"] = [str(p) for p in cfg.policy_paths]
     result = {"config": config, "machine": machine(), "policies": []}
     indices = None
-    for path in cfg.policy_paths:
+    for k, path in enumerate(cfg.policy_paths):
         logger.info("NFE study: %s", path)
         policy, indices = study_policy(cfg, Path(path), indices)
-        policy["label"] = f"{policy['objective']} ({Path(path).parts[-4] if len(Path(path).parts) >= 4 else path})"
+        policy["label"] = cfg.labels[k] if cfg.labels else default_label(policy, Path(path))
         result["policies"].append(policy)
         for method, rows in policy["curves"].items():
             logger.info("  %s: %s", method, ", ".join(f"NFE {r['nfe']}: {r['integration_error']['mean']:.4f}" for r in rows))
