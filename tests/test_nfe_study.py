@@ -107,3 +107,5 @@ def test_nfe_study_rejects_bad_input_early(tmp_path, toy_dataset_root):
     (tmp_path / "config.json").write_text("{}")
     with pytest.raises(ValueError, match="--labels: 2 labels for 1"):
         NFEStudyConfig(policy_paths=[tmp_path], dataset_repo_id="x", labels=["a", "b"])
+    with pytest.raises(ValueError, match="--labels must be distinct"):
+        NFEStudyConfig(policy_paths=[tmp_path, tmp_path], dataset_repo_id="x", labels=["a", "a"])

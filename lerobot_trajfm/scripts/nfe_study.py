@@ -166,11 +166,11 @@ def study_policy(cfg: NFEStudyConfig, path: Path, indices: list[int] | None) -> 
     result = {"path": str(path), "objective": policy_cfg.objective, "solver_configured": policy_cfg.solver,
               "num_inference_steps_configured": policy_cfg.num_inference_steps, "seconds": round(seconds, 1),
               "curves": {}}  # fmt: skip
-    if flow:  # L_CFM's hyperparameters tell Consistency FM as the paper configures it from FlowPolicy's
-        result.update(cfm_delta=policy_cfg.cfm_delta, cfm_alpha=policy_cfg.cfm_alpha)
     if not flow:
         result["sampler_to_demo"] = _summary(per_sample.pop("sampler_to_demo"))
         return result, sample_indices
+    # L_CFM's hyperparameters tell Consistency FM as the paper configures it from FlowPolicy's
+    result.update(cfm_delta=policy_cfg.cfm_delta, cfm_alpha=policy_cfg.cfm_alpha)
     result["reference_to_demo"] = _summary(per_sample.pop("reference_to_demo"))
     for (method, n), values in sorted(per_sample.items(), key=lambda kv: (kv[0][0], kv[0][1])):
         result["curves"].setdefault(method, []).append(
