@@ -11,7 +11,14 @@ import pytest
 import torch
 
 from lerobot_trajfm.core.solvers import integrate
-from lerobot_trajfm.scripts.nfe_study import NFEStudyConfig, chunk_errors, default_label, run, steps_for
+from lerobot_trajfm.scripts.nfe_study import (
+    NFEStudyConfig,
+    chunk_errors,
+    ddim_chunk_errors,
+    default_label,
+    run,
+    steps_for,
+)
 
 
 def test_steps_for_spends_exactly_the_budget():
@@ -38,6 +45,29 @@ def test_chunk_errors_are_zero_for_a_constant_field_and_follow_the_solver_order(
     torch.testing.assert_close(lin[("rk4", 8)]["integration_error"], rk4, rtol=2e-2, atol=1e-6)
     exact = integrate(lambda x, t: x, noise, method="rk4", num_steps=64)
     torch.testing.assert_close(exact, math.e * noise, rtol=1e-6, atol=1e-6)
+
+
+def test_ddim_chunk_errors_are_zero_for_the_exact_denoiser_of_a_point_mass():
+    """Data at one point c: the exact clean-sample prediction is c at every noise level, and
+    DDIM returns c at any step count (its last step lands on alpha = 1), so the integration error
+    is 0 and the error to a target is |c - target|. A denoiser that ignores its input otherwise
+    (here: the noisy input itself) is not exact: DDIM then depends on the step count."""
+    from lerobot_trajfm.core.diffusion import make_schedulers
+
+    _, scheduler = make_schedulers(num_train_timesteps=100)
+    noise = torch.randn(5, 4, 2, generator=torch.Generator().manual_seed(0))
+    c = torch.full((4, 2), 0.3)
+    target = torch.full((5, 4, 2), -0.2)
+    out = ddim_chunk_errors(lambda x, k: c.expand_as(x), noise, target, [1, 2, 4, 20, 100, 200], scheduler)
+    assert sorted(n for key, n in (k for k in out if isinstance(k, tuple))) == [1, 2, 4, 20, 100]  # 200 > 100: skipped
+    for n in (1, 2, 4, 20, 100):
+        assert float(out[("ddim", n)]["integration_error"].max()) < 1e-6
+        torch.testing.assert_close(out[("ddim", n)]["error_to_demo"], torch.full((5,), 0.5))
+    assert [out[("ddim", n)]["first_timestep"] for n in (1, 2, 4, 20, 100)] == [0, 50, 75, 95, 99]
+    torch.testing.assert_close(out["reference_to_demo"], torch.full((5,), 0.5))
+    identity = ddim_chunk_errors(lambda x, k: x.clamp(-1, 1), noise, target, [1, 100], scheduler)
+    assert float(identity[("ddim", 100)]["integration_error"].max()) < 1e-6  # the reference itself
+    assert float(identity[("ddim", 1)]["integration_error"].min()) > 0
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +101,11 @@ def test_nfe_study_runs_on_three_checkpoints_and_writes_json_and_png(three_check
     assert (tmp_path / "nfe" / "nfe_study.png").stat().st_size > 1000
     assert [p["objective"] for p in saved["policies"]] == ["trajfm", "consistency_fm", "ddpm"]
     assert len(saved["sample_indices"]) == 6 and saved == json.loads(json.dumps(result))
-    ddpm = saved["policies"][2]  # no velocity field: only its own DDIM sampler's error to the demo
-    assert ddpm["curves"] == {} and ddpm["sampler_to_demo"]["n"] == 6 and ddpm["sampler_to_demo"]["mean"] > 0
+    ddpm = saved["policies"][2]  # no velocity field: its DDIM sampler at each budget, and at its configured 20 steps
+    assert ddpm["sampler_to_demo"]["n"] == 6 and ddpm["sampler_to_demo"]["mean"] > 0
+    assert list(ddpm["curves"]) == ["ddim"] and [r["nfe"] for r in ddpm["curves"]["ddim"]] == [4, 8]
+    assert [r["first_timestep"] for r in ddpm["curves"]["ddim"]] == [75, 84]  # leading spacing of 100 timesteps
+    assert ddpm["reference"] == "DDIM at all 100 training timesteps" and ddpm["reference_to_demo"]["n"] == 6
     for policy in saved["policies"][:2]:
         assert [r["nfe"] for r in policy["curves"]["euler"]] == [4, 8]
         assert [r["nfe"] for r in policy["curves"]["rk4"]] == [4, 8]

@@ -21,9 +21,14 @@ and compared with
 - the demonstration's own action chunk for that window: the *error to the demo*, which also
   contains what the field itself got wrong.
 
-Policies trained with ``objective=ddpm`` (DP3's baseline) have no velocity field: for them only
-the error to the demo of their own DDIM sampler (the configured step count) is reported, on the
-same windows and noise, so the three methods' accuracy can be compared. The success
+Policies trained with ``objective=ddpm`` (DP3's baseline) have no velocity field; their DDIM
+sampler (deterministic, eta = 0) is a solver of its own: for them the curve ``ddim`` gives, at
+each budget in ``--nfe`` up to ``ddpm_num_train_timesteps`` (one network call per DDIM step), the
+error to the demo and the *integration error* against DDIM over every training timestep (the
+finest schedule it has), on the same windows and noise, plus the error to the demo at the
+configured step count (``sampler_to_demo``). Each row also records the budget's first timestep:
+DDIM's "leading" spacing (diffusers' default, DP3's) starts N steps at (N - 1) * T / N, so at
+one step the network is asked to denoise pure noise as if it were at t = 0. The success
 rate at each NFE is a closed-loop question (``lerobot-eval --policy.num_inference_steps=N``);
 this script answers the offline one. Writes ``nfe_study.json`` (every number, the commands'
 inputs, machine) and ``nfe_study.png`` (error vs NFE, log-log, one curve per policy x solver).
@@ -106,6 +111,28 @@ def chunk_errors(velocity_fn, noise: Tensor, target: Tensor, nfe: list[int], ref
     return out
 
 
+def ddim_chunk_errors(denoiser, noise: Tensor, target: Tensor, nfe: list[int], scheduler) -> dict:
+    """Per-sample RMS errors (B,) of DDIM at each step count in ``nfe`` (at most the scheduler's
+    training timesteps; larger budgets are skipped) against DDIM over every training timestep and
+    ``target``, and each budget's first timestep (``"first_timestep"``)."""
+    from ..core.diffusion import ddim_sample
+
+    total = scheduler.config.num_train_timesteps
+
+    def rms(a: Tensor, b: Tensor) -> Tensor:
+        return (a - b).pow(2).flatten(1).mean(1).sqrt()
+
+    reference = ddim_sample(denoiser, noise, scheduler, num_inference_steps=total)
+    out = {"reference_to_demo": rms(reference, target)}
+    for n in nfe:
+        if n > total:
+            continue
+        end = ddim_sample(denoiser, noise, scheduler, num_inference_steps=n)
+        out[("ddim", n)] = {"integration_error": rms(end, reference), "error_to_demo": rms(end, target),
+                            "first_timestep": int(scheduler.timesteps[0])}  # fmt: skip
+    return out
+
+
 def load_windows(cfg: NFEStudyConfig, policy_cfg) -> tuple[list[int], object]:
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
@@ -138,6 +165,7 @@ def study_policy(cfg: NFEStudyConfig, path: Path, indices: list[int] | None) -> 
     g = torch.Generator().manual_seed(cfg.seed + 1)
     noise_all = torch.randn(len(sample_indices), horizon, action_dim, generator=g)
     per_sample: dict = {}
+    first_timesteps: dict = {}  # DDIM: each budget's first timestep
     start = time.perf_counter()
     with torch.inference_mode():
         for lo in range(0, len(sample_indices), cfg.batch_size):
@@ -147,16 +175,18 @@ def study_policy(cfg: NFEStudyConfig, path: Path, indices: list[int] | None) -> 
             batch = pre(batch)
             inputs = policy._prepare_inputs(batch, training=True)
             noise = noise_all[lo : lo + len(rows)]
-            if not flow:  # its own sampler only: the error of its chunk to the demo
-                chunk = model.sample_horizon(inputs, noise=noise)
-                error = (chunk - inputs["action"]).pow(2).flatten(1).mean(1).sqrt()
-                per_sample.setdefault("sampler_to_demo", []).extend(error.tolist())
-                continue
             cond = model.encode(inputs)
-            velocity_fn = lambda x, t, c=cond: model.velocity(x, t, c)  # noqa: E731
-            errors = chunk_errors(velocity_fn, noise, inputs["action"], cfg.nfe, cfg.reference_steps)
+            if flow:
+                velocity_fn = lambda x, t, c=cond: model.velocity(x, t, c)  # noqa: E731
+                errors = chunk_errors(velocity_fn, noise, inputs["action"], cfg.nfe, cfg.reference_steps)
+            else:  # DDIM, DP3's sampler: at each budget, and at the configured one
+                denoiser = lambda x, k, c=cond: model.velocity_net(x, k, c)  # noqa: E731
+                errors = ddim_chunk_errors(denoiser, noise, inputs["action"], cfg.nfe, model.ddim_scheduler)
+                chunk = model.sample_horizon(inputs, noise=noise)
+                errors["sampler_to_demo"] = (chunk - inputs["action"]).pow(2).flatten(1).mean(1).sqrt()
             for key, value in errors.items():
                 if isinstance(value, dict):
+                    first_timesteps[key] = value.pop("first_timestep", None)
                     slot = per_sample.setdefault(key, {"integration_error": [], "error_to_demo": []})
                     for name in slot:
                         slot[name].extend(value[name].tolist())
@@ -166,16 +196,17 @@ def study_policy(cfg: NFEStudyConfig, path: Path, indices: list[int] | None) -> 
     result = {"path": str(path), "objective": policy_cfg.objective, "solver_configured": policy_cfg.solver,
               "num_inference_steps_configured": policy_cfg.num_inference_steps, "seconds": round(seconds, 1),
               "curves": {}}  # fmt: skip
-    if not flow:
+    if flow:  # L_CFM's hyperparameters tell Consistency FM as the paper configures it from FlowPolicy's
+        result.update(cfm_delta=policy_cfg.cfm_delta, cfm_alpha=policy_cfg.cfm_alpha)
+    else:
         result["sampler_to_demo"] = _summary(per_sample.pop("sampler_to_demo"))
-        return result, sample_indices
-    # L_CFM's hyperparameters tell Consistency FM as the paper configures it from FlowPolicy's
-    result.update(cfm_delta=policy_cfg.cfm_delta, cfm_alpha=policy_cfg.cfm_alpha)
+        result["reference"] = f"DDIM at all {policy_cfg.ddpm_num_train_timesteps} training timesteps"
     result["reference_to_demo"] = _summary(per_sample.pop("reference_to_demo"))
     for (method, n), values in sorted(per_sample.items(), key=lambda kv: (kv[0][0], kv[0][1])):
-        result["curves"].setdefault(method, []).append(
-            {"nfe": n, "steps": steps_for(method, n), **{name: _summary(v) for name, v in values.items()}}
-        )
+        row = {"nfe": n, "steps": n if method == "ddim" else steps_for(method, n)}
+        if first_timesteps.get((method, n)) is not None:
+            row["first_timestep"] = first_timesteps[(method, n)]
+        result["curves"].setdefault(method, []).append({**row, **{name: _summary(v) for name, v in values.items()}})
     return result, sample_indices
 
 
@@ -193,22 +224,21 @@ def plot(result: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
     for k, policy in enumerate(result["policies"]):
-        for method, line in (("rk4", "-"), ("euler", "--")):
+        for method, line in (("rk4", "-"), ("euler", "--"), ("ddim", "-.")):
             rows = policy["curves"].get(method, [])
             if not rows:
                 continue
-            nfe = [r["nfe"] for r in rows]
             for ax, name in zip(axes, ("integration_error", "error_to_demo"), strict=True):
-                mean = [r[name]["mean"] for r in rows]
-                half = [r[name]["ci95_half_width"] for r in rows]
+                # DDIM's reference is one of its budgets: its zero error has no place on a log axis
+                shown = [r for r in rows if r[name]["mean"] > 0]
+                nfe = [r["nfe"] for r in shown]
+                mean = [r[name]["mean"] for r in shown]
+                half = [r[name]["ci95_half_width"] for r in shown]
                 ax.errorbar(nfe, mean, yerr=half, fmt=line, color=f"C{k}", marker="o", ms=3, capsize=2,
                             label=f"{policy['label']}, {method}")  # fmt: skip
         if "reference_to_demo" in policy:
             axes[1].axhline(policy["reference_to_demo"]["mean"], color=f"C{k}", lw=0.8, ls=":")
-        else:  # ddpm: its own sampler at its configured steps
-            axes[1].axhline(policy["sampler_to_demo"]["mean"], color=f"C{k}", lw=1.2, ls="-.",
-                            label=f"{policy['label']}, DDIM-{policy['num_inference_steps_configured']}")  # fmt: skip
-    for ax, title in zip(axes, ("vs the field's own RK4 fine-step solution", "vs the demonstration's actions (dotted: fine-step)"), strict=True):
+    for ax, title in zip(axes, ("vs the field's own RK4 fine-step solution (DDIM: at every timestep)", "vs the demonstration's actions (dotted: fine-step)"), strict=True):
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("network evaluations per action chunk (NFE)")
@@ -216,8 +246,6 @@ def plot(result: dict, path: Path) -> None:
         ax.set_title(title, fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=7)
-    if any("sampler_to_demo" in p for p in result["policies"]):
-        axes[1].legend(fontsize=7)
     fig.suptitle(f"{result['config']['dataset_repo_id']}: {result['config']['num_samples']} windows (bars: 95% CI)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
