@@ -32,6 +32,7 @@ def test_baselines_default_to_their_paper_solvers():
         "squaredcos_cap_v2",
         "sample",
     )
+    assert ddpm.ddpm_timestep_spacing == "leading"  # DP3's DDIM (diffusers' default)
     # explicit values win
     assert TrajFMConfig(device="cpu", solver="euler", num_inference_steps=4).solver == "euler"
 
@@ -59,6 +60,8 @@ def test_cpu_preset_is_explicit_and_only_changes_the_unet():
         ({"vel_points": 1}, "vel_points"),
         ({"ema_decay": 1.0}, "ema_decay"),
         ({"aux_batch_fraction": 0.0}, "aux_batch_fraction"),
+        ({"objective": "ddpm", "num_inference_steps": 101}, "at most policy.ddpm_num_train_timesteps=100"),
+        ({"objective": "ddpm", "ddpm_timestep_spacing": "uniform"}, "policy.ddpm_timestep_spacing"),
     ],
 )
 def test_bad_config_is_rejected_at_construction(kwargs, match):

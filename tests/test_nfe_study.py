@@ -65,6 +65,9 @@ def test_ddim_chunk_errors_are_zero_for_the_exact_denoiser_of_a_point_mass():
         torch.testing.assert_close(out[("ddim", n)]["error_to_demo"], torch.full((5,), 0.5))
     assert [out[("ddim", n)]["first_timestep"] for n in (1, 2, 4, 20, 100)] == [0, 50, 75, 95, 99]
     torch.testing.assert_close(out["reference_to_demo"], torch.full((5,), 0.5))
+    _, trailing = make_schedulers(num_train_timesteps=100, timestep_spacing="trailing")
+    out = ddim_chunk_errors(lambda x, k: c.expand_as(x), noise, target, [1, 2, 40], trailing)
+    assert [out[("ddim", n)]["first_timestep"] for n in (1, 2, 40)] == [99, 99, 99]  # every budget starts at T - 1
     identity = ddim_chunk_errors(lambda x, k: x.clamp(-1, 1), noise, target, [1, 100], scheduler)
     assert float(identity[("ddim", 100)]["integration_error"].max()) < 1e-6  # the reference itself
     assert float(identity[("ddim", 1)]["integration_error"].min()) > 0

@@ -238,3 +238,17 @@ def test_factory_resolves_trajfm_in_a_bare_interpreter(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "TrajFMPolicy TrajFMConfig trajfm" in out.stdout
+
+
+def test_ddim_timestep_spacing_can_be_chosen_when_loading(tmp_path):
+    """A ddpm checkpoint samples with DP3's leading spacing unless told otherwise at load time:
+    DDIM-4 of 100 timesteps visits 75, 50, 25, 0 (leading) or 99, 74, 49, 24 (trailing)."""
+    config = tiny_config(objective="ddpm", num_inference_steps=4)
+    TrajFMPolicy(config).save_pretrained(tmp_path)
+    for spacing, expected in (("leading", [75, 50, 25, 0]), ("trailing", [99, 74, 49, 24])):
+        cfg = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=[f"--ddpm_timestep_spacing={spacing}"])
+        loaded = TrajFMPolicy.from_pretrained(tmp_path, config=cfg)
+        seen = []
+        loaded.inference_model.velocity_net.register_forward_hook(lambda m, args, out: seen.append(int(args[1][0])))
+        loaded.predict_action_chunk(random_batch(config))
+        assert seen == expected, spacing

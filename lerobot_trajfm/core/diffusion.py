@@ -24,8 +24,10 @@ def make_schedulers(
     prediction_type: str = "sample",
     clip_sample: bool = True,
     clip_sample_range: float = 1.0,
+    timestep_spacing: str = "leading",
 ):
-    """A (DDPMScheduler, DDIMScheduler) pair sharing one noise schedule."""
+    """A (DDPMScheduler, DDIMScheduler) pair sharing one noise schedule; ``timestep_spacing``
+    places DDIM's inference steps ("leading", DP3's: N steps start at (N - 1) * (T // N))."""
     from diffusers import DDIMScheduler, DDPMScheduler
 
     kwargs = dict(
@@ -35,7 +37,8 @@ def make_schedulers(
         clip_sample=clip_sample,
         clip_sample_range=clip_sample_range,
     )
-    return DDPMScheduler(**kwargs), DDIMScheduler(set_alpha_to_one=True, steps_offset=0, **kwargs)
+    ddim = DDIMScheduler(set_alpha_to_one=True, steps_offset=0, timestep_spacing=timestep_spacing, **kwargs)
+    return DDPMScheduler(**kwargs), ddim
 
 
 def ddpm_loss(

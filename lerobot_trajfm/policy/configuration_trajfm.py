@@ -24,6 +24,7 @@ SOLVERS = {"trajfm": ("rk4", "euler"), "consistency_fm": ("rk4", "euler"), "ddpm
 # What each objective's paper row runs at inference (section VI-C) when `solver` /
 # `num_inference_steps` are left unset: Traj-Consistent FM integrates with 30 RK4 steps
 # (section V-D), FlowPolicy (Consistency FM) with one Euler step, DP3 with 20 DDIM steps.
+DDIM_TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")  # diffusers' DDIMScheduler options
 INFERENCE_DEFAULTS = {"trajfm": ("rk4", 30), "consistency_fm": ("euler", 1), "ddpm": ("ddim", 20)}
 
 # Explicit size presets. A preset only changes fields still at their paper value.
@@ -96,6 +97,12 @@ class TrajFMConfig(PreTrainedConfig):
     DDPM baseline (objective="ddpm", DP3's recipe):
         ddpm_num_train_timesteps (100), ddpm_beta_schedule ("squaredcos_cap_v2"),
         ddpm_prediction_type ("sample"), ddpm_clip_sample (True), ddpm_clip_sample_range (1).
+        ddpm_timestep_spacing: where DDIM's num_inference_steps steps lie among the training
+            timesteps T. "leading" (DP3's and diffusers' default) puts N steps at multiples of
+            T // N from (N - 1) * (T // N) down, so DDIM-20 of T = 100 starts at 95, DDIM-40 at
+            78 and DDIM-1 at 0 (pure noise denoised as if it were clean); "trailing" always
+            starts at T - 1; "linspace" spreads them over [0, T - 1]. num_inference_steps
+            must be at most ddpm_num_train_timesteps.
 
     Speed:
         compile: compile the velocity UNet and the observation encoder with ``torch.compile``
@@ -176,6 +183,7 @@ class TrajFMConfig(PreTrainedConfig):
     ddpm_prediction_type: str = "sample"
     ddpm_clip_sample: bool = True
     ddpm_clip_sample_range: float = 1.0
+    ddpm_timestep_spacing: str = "leading"
 
     # Optimisation (DP3's recipe; the paper does not state one).
     optimizer_lr: float = 1e-4
@@ -222,6 +230,16 @@ class TrajFMConfig(PreTrainedConfig):
             "n_groups", "time_embed_dim", "point_feature_dim", "state_feature_dim",
             "ddpm_num_train_timesteps",
         )  # fmt: skip
+        if self.ddpm_timestep_spacing not in DDIM_TIMESTEP_SPACINGS:
+            raise ValueError(
+                f"policy.ddpm_timestep_spacing must be one of {DDIM_TIMESTEP_SPACINGS}, "
+                f"got {self.ddpm_timestep_spacing!r}"
+            )
+        if self.objective == "ddpm" and self.num_inference_steps > self.ddpm_num_train_timesteps:
+            raise ValueError(
+                f"policy.num_inference_steps={self.num_inference_steps}: DDIM takes at most "
+                f"policy.ddpm_num_train_timesteps={self.ddpm_num_train_timesteps} steps"
+            )
         if self.vel_points < 2:
             raise ValueError(f"policy.vel_points must be >= 2 (consecutive pairs), got {self.vel_points}")
         for name in ("lambda_rect", "lambda_multistep", "lambda_vel", "lambda_action", "cfm_alpha"):

@@ -85,6 +85,7 @@ class TrajFMModel(nn.Module):
                 prediction_type=config.ddpm_prediction_type,
                 clip_sample=config.ddpm_clip_sample,
                 clip_sample_range=config.ddpm_clip_sample_range,
+                timestep_spacing=config.ddpm_timestep_spacing,
             )
 
     # ----- networks -----
