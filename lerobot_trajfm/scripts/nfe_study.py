@@ -27,7 +27,7 @@ each budget in ``--nfe`` up to ``ddpm_num_train_timesteps`` (one network call pe
 error to the demo and the *integration error* against DDIM over every training timestep (the
 finest schedule it has), on the same windows and noise, plus the error to the demo at the
 configured step count (``sampler_to_demo``). Each row also records the budget's first timestep:
-DDIM's "leading" spacing (diffusers' default, DP3's) starts N steps at (N - 1) * T / N, so at
+DDIM's "leading" spacing (diffusers' default, DP3's) starts N steps at (N - 1) * (T // N), so at
 one step the network is asked to denoise pure noise as if it were at t = 0. The success
 rate at each NFE is a closed-loop question (``lerobot-eval --policy.num_inference_steps=N``);
 this script answers the offline one. Writes ``nfe_study.json`` (every number, the commands'
@@ -93,13 +93,14 @@ def steps_for(method: str, nfe: int) -> int | None:
     return nfe // per if nfe % per == 0 else None
 
 
+def rms(a: Tensor, b: Tensor) -> Tensor:
+    """Per-sample RMS difference (B,) of two batches of action chunks."""
+    return (a - b).pow(2).flatten(1).mean(1).sqrt()
+
+
 def chunk_errors(velocity_fn, noise: Tensor, target: Tensor, nfe: list[int], reference_steps: int) -> dict:
     """Per-sample RMS errors (B,) of each solver x NFE against the fine-step reference and ``target``."""
     reference = integrate(velocity_fn, noise, method="rk4", num_steps=reference_steps)
-
-    def rms(a: Tensor, b: Tensor) -> Tensor:
-        return (a - b).pow(2).flatten(1).mean(1).sqrt()
-
     out = {"reference_to_demo": rms(reference, target)}
     for method in SOLVERS:
         for n in nfe:
@@ -118,10 +119,6 @@ def ddim_chunk_errors(denoiser, noise: Tensor, target: Tensor, nfe: list[int], s
     from ..core.diffusion import ddim_sample
 
     total = scheduler.config.num_train_timesteps
-
-    def rms(a: Tensor, b: Tensor) -> Tensor:
-        return (a - b).pow(2).flatten(1).mean(1).sqrt()
-
     reference = ddim_sample(denoiser, noise, scheduler, num_inference_steps=total)
     out = {"reference_to_demo": rms(reference, target)}
     for n in nfe:
@@ -183,7 +180,7 @@ def study_policy(cfg: NFEStudyConfig, path: Path, indices: list[int] | None) -> 
                 denoiser = lambda x, k, c=cond: model.velocity_net(x, k, c)  # noqa: E731
                 errors = ddim_chunk_errors(denoiser, noise, inputs["action"], cfg.nfe, model.ddim_scheduler)
                 chunk = model.sample_horizon(inputs, noise=noise)
-                errors["sampler_to_demo"] = (chunk - inputs["action"]).pow(2).flatten(1).mean(1).sqrt()
+                errors["sampler_to_demo"] = rms(chunk, inputs["action"])
             for key, value in errors.items():
                 if isinstance(value, dict):
                     first_timesteps[key] = value.pop("first_timestep", None)
